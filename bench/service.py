@@ -254,13 +254,18 @@ class SimRobot:
     def commanded(self, t: float, v_cmd: Any, seq: int) -> None:
         self.sent.append((t, [float(x) for x in v_cmd], seq))
 
-    def observe_due(self) -> bool:
-        """Publish the measurement of the command sent ``lag`` ticks ago, stamped t_cmd + τ."""
+    def measurement_due(self) -> tuple[float, list[float]] | None:
+        """(t_cmd + τ, v_cmd + disturbance) of the command sent ``lag`` ticks ago, once it is due."""
         if len(self.sent) <= self.lag:
-            return False
+            return None
         t_cmd, v_cmd, _ = self.sent.popleft()
         d = self.disturbance
-        return self.bot.observe([v_cmd[0] + d[0], v_cmd[1] + d[1], v_cmd[2] + d[2]], t=t_cmd + TAU)
+        return t_cmd + TAU, [v_cmd[0] + d[0], v_cmd[1] + d[1], v_cmd[2] + d[2]]
+
+    def observe_due(self) -> bool:
+        """Publish the measurement that is due (one put for this robot)."""
+        m = self.measurement_due()
+        return m is not None and self.bot.observe(m[1], t=m[0])
 
 
 # --------------------------------------------------------------------------- single robot
@@ -361,7 +366,35 @@ def qos_probe(echo: Service, rounds: int, burst_every: int = 8, burst_robots: in
 
 
 # --------------------------------------------------------------------------- fleet load
-def _fleet_run(robots: list[SimRobot], hz: float, duration: float, record: bool) -> dict[str, Any]:
+def _tick_per_robot(robots: list[SimRobot], t: float, tally: Tally, record: bool) -> int:
+    """One query and one put per robot: every predict goes out, then the replies are read."""
+    pending = [sim.bot.predict_begin(sim.v_des(t), t=t) for sim in robots]
+    for sim, p in zip(robots, pending):
+        r = p.result()
+        sim.commanded(t, r.v_cmd, r.seq)
+        if record:
+            tally.add(r)
+    # observations after the replies: sent before them they compete with the predicts for the
+    # server's GIL (measured here: SSL p50 3.3 ms against 1.7-2.3 ms)
+    return sum(sim.observe_due() for sim in robots)
+
+
+def _tick_batch(client: Any, robots: list[SimRobot], t: float, tally: Tally, record: bool) -> int:
+    """One batch query for every robot's predict, then one batch put of the measurements due."""
+    results = client.predict_batch({sim.bot.robot_id: sim.v_des(t) for sim in robots}, t=t)
+    for sim in robots:
+        r = results[sim.bot.robot_id]
+        sim.commanded(t, r.v_cmd, r.seq)
+        if record:
+            tally.add(r)
+    due = {sim.bot.robot_id: m for sim in robots if (m := sim.measurement_due()) is not None}
+    if not due:
+        return 0
+    return client.observe_batch({rid: m[1] for rid, m in due.items()}, t={rid: m[0] for rid, m in due.items()})
+
+
+def _fleet_run(robots: list[SimRobot], hz: float, duration: float, record: bool, batch: bool = False) -> dict[str, Any]:
+    client = robots[0].bot._client
     period = 1.0 / hz
     clock = robots[0].bot._clock
     tally = Tally([])
@@ -380,16 +413,10 @@ def _fleet_run(robots: list[SimRobot], hz: float, duration: float, record: bool)
         if late > period:  # behind by more than a tick: skip, never burst
             next_tick += period * math.ceil(late / period)
         t = clock()
-        pending = [sim.bot.predict_begin(sim.v_des(t), t=t) for sim in robots]
-        for sim, p in zip(robots, pending):
-            r = p.result()
-            sim.commanded(t, r.v_cmd, r.seq)
-            if record:
-                tally.add(r)
-        # observations after the replies: sent before them they compete with the predicts for the
-        # server's GIL (measured here: SSL p50 3.3 ms against 1.7-2.3 ms)
-        for sim in robots:
-            observes += sim.observe_due()
+        if batch:
+            observes += _tick_batch(client, robots, t, tally, record)
+        else:
+            observes += _tick_per_robot(robots, t, tally, record)
         ticks += 1
         predicts += len(robots)
     elapsed = time.perf_counter() - start
@@ -440,17 +467,19 @@ def _handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
 
 def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration: float,
                warmup: float = 0.5, case: str = "search", counters: bool = True,
-               rtts_out: list[float] | None = None) -> dict[str, Any]:
+               rtts_out: list[float] | None = None, batch: bool = False) -> dict[str, Any]:
     """One fleet load: n_robots robots at hz (predict + observe each tick), learning on.
+    ``batch``: one batch query and one batch put per tick for all robots (predict_batch /
+    observe_batch) instead of one per robot; messages are still counted per robot.
     ``counters=False`` skips the admin queries (for the echo, which has no admin); ``rtts_out``
     receives every round trip (s) of the measured part."""
-    ids = [f"b{i:02d}" for i in range(n_robots)]
+    ids = [f"{'f' if batch else 'b'}{i:02d}" for i in range(n_robots)]  # fresh models per mode
     robots = [SimRobot(client, rid, i, hz) for i, rid in enumerate(ids)]
-    _fleet_run(robots, hz, warmup, record=False)
+    _fleet_run(robots, hz, warmup, record=False, batch=batch)
     none = {"samples": 0, "dropped": 0, "unpaired": 0}
     before = _server_counters(client, ids) if counters else none
     cpu0 = cpu_seconds(server_pid)
-    run = _fleet_run(robots, hz, duration, record=True)
+    run = _fleet_run(robots, hz, duration, record=True, batch=batch)
     cpu1 = cpu_seconds(server_pid)
     after = _server_counters(client, ids) if counters else none
     tally: Tally = run["tally"]
@@ -459,11 +488,13 @@ def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration:
     msgs = run["predicts"] + run["observes"]
     pct = percentiles_us(tally.rtts)
     entry = {
-        "case": case, "robots": n_robots, "hz": hz,
+        "case": case, "mode": "batch" if batch else "per_robot", "robots": n_robots, "hz": hz,
         "achieved_hz": round(run["ticks"] / run["elapsed"], 1),
         "timeouts": tally.timeouts, "lost": tally.lost, "errors": tally.errors,
         "rtt_us_p50": pct["rtt_us_p50"], "rtt_us_p90": pct["rtt_us_p90"], "rtt_us_p99": pct["rtt_us_p99"],
+        # per robot message (a predict or an observe of one robot), also in batch mode
         "server_cpu_us_per_msg": round(1e6 * (cpu1 - cpu0) / max(1, msgs), 1),
+        "wire_msgs_per_tick": 2 if batch else 2 * n_robots,
         "server_cpu_fraction": round((cpu1 - cpu0) / run["elapsed"], 3),
         "duration_s": round(run["elapsed"], 2), "predicts": run["predicts"], "observes": run["observes"],
         "learned": after["samples"] - before["samples"],
@@ -482,8 +513,8 @@ def held(entry: dict[str, Any], p99_limit_us: float) -> bool:
 
 
 def search_max_fleet(client: Any, server_pid: int, robots_grid: Sequence[int], hz_grid: Sequence[int],
-                     duration: float, progress: Any = None,
-                     attempts: int = 2) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+                     duration: float, progress: Any = None, attempts: int = 2,
+                     batch: bool = False) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
     """Escalate hz per robot count until a load is not held; a robot count never tries an hz that a
     smaller robot count failed (more robots at the same rate cannot be easier); stop when even the
     lowest rate fails. A load that is not held is tried up to ``attempts`` times (the machine is
@@ -495,7 +526,7 @@ def search_max_fleet(client: Any, server_pid: int, robots_grid: Sequence[int], h
         passed_any = False
         for j, hz in enumerate(hz_grid[:hz_ceiling]):
             for attempt in range(1, attempts + 1):
-                e = fleet_load(client, server_pid, n, hz, duration, case="search")
+                e = fleet_load(client, server_pid, n, hz, duration, case="search", batch=batch)
                 e["attempt"] = attempt
                 entries.append(e)
                 if progress:
@@ -508,7 +539,7 @@ def search_max_fleet(client: Any, server_pid: int, robots_grid: Sequence[int], h
             passed_any = True
             if best is None or (n * hz, n) > (best["robots"] * best["hz"], best["robots"]):
                 best = {"robots": n, "hz": hz, "predicts_per_s": n * hz, "rtt_us_p99": e["rtt_us_p99"],
-                        "attempt": e["attempt"]}
+                        "attempt": e["attempt"], "mode": e["mode"]}
         if not passed_any:
             break
     return entries, best
@@ -520,7 +551,7 @@ def start_variants(fleet_file: Path, variants: dict[str, Sequence[str]]) -> dict
 
 
 def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_robots: int, hz: float,
-             seconds: float, segments: int) -> dict[str, Any]:
+             seconds: float, segments: int, modes: Sequence[bool] = (False,)) -> dict[str, Any]:
     """The same fleet load against servers that differ only in their flags (from
     :func:`start_variants`), all running at once, in alternating segments so that every variant sees
     the same machine noise. Per variant: server CPU per message over its segments, timeouts and
@@ -529,12 +560,16 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
     try:
         for name, srv in servers.items():
             clients[name] = open_client(srv)
-        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
-        rtts: dict[str, list[float]] = {name: [] for name in variants}
+        # result name: the variant's, with "_batch" for the batch mode (modes: False = per robot)
+        label = {(name, batch): name + ("_batch" if batch else "") for name in variants for batch in modes}
+        runs: dict[str, list[dict[str, Any]]] = {v: [] for v in label.values()}
+        rtts: dict[str, list[float]] = {v: [] for v in label.values()}
         for _ in range(segments):
-            for name in variants:
-                runs[name].append(fleet_load(clients[name], servers[name].pid, n_robots, hz, seconds / segments,
-                                             case=f"ab:{name}", rtts_out=rtts[name]))
+            for batch in modes:
+                for name in variants:
+                    key = label[name, batch]
+                    runs[key].append(fleet_load(clients[name], servers[name].pid, n_robots, hz, seconds / segments,
+                                                case=f"ab:{key}", rtts_out=rtts[key], batch=batch))
         out: dict[str, Any] = {"robots": n_robots, "hz": hz, "seconds_each": seconds, "segments": segments,
                                "variants": {name: list(args) for name, args in variants.items()}}
         for name, entries in runs.items():
@@ -560,11 +595,14 @@ RECORDING_VARIANTS: dict[str, Sequence[str]] = {"no_record": ["--no-record"], "r
 def recording_overhead(servers: dict[str, Service], seconds: float, segments: int) -> dict[str, Any]:
     """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
     fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS)."""
-    ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments)
-    base, rec = ab["no_record"]["server_cpu_us_per_msg"], ab["record"]["server_cpu_us_per_msg"]
-    ab["overhead_fraction"] = round(rec / base - 1.0, 4) if base > 0 else None
+    ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
     ab["target_max_fraction"] = RECORDING_TARGET
-    ab["met"] = ab["overhead_fraction"] is not None and ab["overhead_fraction"] <= RECORDING_TARGET
+    for suffix in ("", "_batch"):
+        base = ab["no_record" + suffix]["server_cpu_us_per_msg"]
+        rec = ab["record" + suffix]["server_cpu_us_per_msg"]
+        frac = round(rec / base - 1.0, 4) if base > 0 else None
+        ab["overhead_fraction" + suffix] = frac
+        ab["met" + suffix] = frac is not None and frac <= RECORDING_TARGET
     return ab
 
 
@@ -595,22 +633,25 @@ def print_report(res: dict[str, Any]) -> None:
     print(f"server/echo p50 ratio {res['ratio_server_to_echo_p50']:.2f} (target <= {SINGLE_RATIO_LIMIT}: "
           f"{'met' if t['single_p50_ratio'] else 'MISSED'}); server p99 <= 1 ms: "
           f"{'met' if t['single_p99_1ms'] else 'MISSED'}\n")
-    cols = ("case", "robots", "hz", "achieved_hz", "timeouts", "rtt_us_p50", "rtt_us_p99", "server_cpu_us_per_msg",
+    cols = ("case", "mode", "robots", "hz", "achieved_hz", "timeouts", "rtt_us_p50", "rtt_us_p99", "server_cpu_us_per_msg",
             "learned", "dropped", "held_p99_5ms")
-    heads = ("case", "robots", "hz", "achieved", "timeouts", "p50 us", "p99 us", "cpu us/msg", "learned", "dropped",
+    heads = ("case", "mode", "robots", "hz", "achieved", "timeouts", "p50 us", "p99 us", "cpu us/msg", "learned", "dropped",
              "p99<=5ms")
     widths = [max(len(h), 8) for h in heads]
     print("  ".join(h.rjust(w) for h, w in zip(heads, widths)))
     for e in res["fleet"]:
         print("  ".join(_fmt(e[c]).rjust(w) for c, w in zip(cols, widths)))
-    e = res.get("echo_ssl")
-    if e:
-        print(f"echo under the same SSL load: p50 {e['rtt_us_p50']:.0f} us, p99 {e['rtt_us_p99']:.0f} us, "
-              f"timeouts {e['timeouts']} (observes unanswered: the echo has no subscriber)")
+    for key, label in (("echo_ssl", "one query per robot"), ("echo_ssl_batch", "one batch query per tick")):
+        e = res.get(key)
+        if e:
+            print(f"echo under the same SSL load, {label}: p50 {e['rtt_us_p50']:.0f} us, p99 {e['rtt_us_p99']:.0f} us, "
+                  f"timeouts {e['timeouts']} (observes unanswered: the echo has no subscriber)")
+    for key, target in (("ssl", "ssl_no_timeouts_p99_2ms"), ("ssl_per_robot", "ssl_per_robot_no_timeouts_p99_2ms")):
+        e = res[key]
+        print(f"SSL {e['robots']} x {e['hz']} Hz, {e['mode']}, for {e['duration_s']} s: timeouts {e['timeouts']}, "
+              f"p50/p99 {e['rtt_us_p50']:.0f}/{e['rtt_us_p99']:.0f} us, server CPU {e['server_cpu_us_per_msg']:.0f} "
+              f"us/msg (target: 0 timeouts, p99 <= 2000 us: {'met' if t[target] else 'MISSED'})")
     ssl = res["ssl"]
-    print(f"\nSSL {ssl['robots']} x {ssl['hz']} Hz for {ssl['duration_s']} s: timeouts {ssl['timeouts']}, "
-          f"p99 {ssl['rtt_us_p99']:.0f} us (target: 0 timeouts, p99 <= 2000 us: "
-          f"{'met' if t['ssl_no_timeouts_p99_2ms'] else 'MISSED'})")
     h = ssl.get("server_handlers")
     if h:
         ph, oh = h["predict_handler_us"], h["observe_handler_us"]
@@ -619,16 +660,20 @@ def print_report(res: dict[str, Any]) -> None:
               f" observe {oh['mean']}/{oh['p50']}/{oh['p99']} us; server CPU {ssl['server_cpu_us_per_msg']:.0f} us/msg")
     ro = res.get("recording_overhead")
     if ro:
-        print(f"recording overhead at 11 x 100 Hz: server CPU {ro['record']['server_cpu_us_per_msg']:.0f} us/msg "
-              f"recording vs {ro['no_record']['server_cpu_us_per_msg']:.0f} us/msg --no-record: "
-              f"{100 * ro['overhead_fraction']:+.1f} % (target <= {100 * ro['target_max_fraction']:.0f} %: "
-              f"{'met' if ro['met'] else 'MISSED'})")
-    best = res["max_fleet_at_p99_5ms"]
-    if best:
-        print(f"highest load held at p99 <= 5 ms: {best['robots']} robots x {best['hz']} Hz "
-              f"({best['predicts_per_s']} predicts/s; goal 16 x 500 Hz: {'met' if t['goal_16x500'] else 'not met'})")
-    else:
-        print("highest load held at p99 <= 5 ms: none of the tried loads")
+        for suffix, label in (("", "one query per robot"), ("_batch", "batched")):
+            print(f"recording overhead at 11 x 100 Hz, {label}: server CPU "
+                  f"{ro['record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg recording vs "
+                  f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg --no-record: "
+                  f"{100 * ro['overhead_fraction' + suffix]:+.1f} % (target <= {100 * ro['target_max_fraction']:.0f} %: "
+                  f"{'met' if ro['met' + suffix] else 'MISSED'})")
+    for key, label in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per robot")):
+        best = res.get(key)
+        if best:
+            print(f"highest load held at p99 <= 5 ms ({label}): {best['robots']} robots x {best['hz']} Hz "
+                  f"({best['predicts_per_s']} predicts/s; goal 16 x 500 Hz: "
+                  f"{'met' if best['predicts_per_s'] >= 16 * 500 else 'not met'})")
+        else:
+            print(f"highest load held at p99 <= 5 ms ({label}): none of the tried loads")
 
 
 # --------------------------------------------------------------------------- main
@@ -667,28 +712,40 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
             res["ratio_server_to_echo_p50"] = round(ratio, 3)
             say("QoS probe: express on/off against the echo")
             res["qos"] = qos_probe(echo, 60 if quick else 800)
-            say("echo under the SSL load (the floor of the fleet numbers; echo does not learn)")
-            res["echo_ssl"] = fleet_load(echo_client, echo.pid, 11, 100, 1.5 if quick else 10.0, case="echo_ssl",
+            say("echo under the SSL load, per robot and batched (the floor of the fleet numbers; echo does not learn)")
+            echo_seconds = 1.5 if quick else 10.0
+            res["echo_ssl"] = fleet_load(echo_client, echo.pid, 11, 100, echo_seconds, case="echo_ssl",
                                          counters=False)
+            res["echo_ssl_batch"] = fleet_load(echo_client, echo.pid, 11, 100, echo_seconds, case="echo_ssl",
+                                               counters=False, batch=True)
             echo_client.close()
             echo.stop()
 
             ssl_duration = 2.0 if quick else 60.0
-            say(f"SSL case: 11 robots x 100 Hz for {ssl_duration:g} s")
-            ssl = fleet_load(server_client, srv.pid, 11, 100, ssl_duration, case="ssl")
+            say(f"SSL case: 11 robots x 100 Hz for {ssl_duration:g} s, one batch query per tick")
+            ssl = fleet_load(server_client, srv.pid, 11, 100, ssl_duration, case="ssl", batch=True)
             res["ssl"] = ssl
-            fleet = [ssl]
+            say(f"SSL case: 11 robots x 100 Hz for {ssl_duration / 2:g} s, one query per robot")
+            ssl_per_robot = fleet_load(server_client, srv.pid, 11, 100, ssl_duration / 2, case="ssl_per_robot")
+            res["ssl_per_robot"] = ssl_per_robot
+            fleet = [ssl, ssl_per_robot]
             robots_grid, hz_grid = (QUICK_SEARCH_ROBOTS, QUICK_SEARCH_HZ) if quick else (SEARCH_ROBOTS, SEARCH_HZ)
             search_duration = 0.8 if quick else 5.0
-            say(f"search: robots {robots_grid} x hz {hz_grid}, {search_duration:g} s each")
-            entries, best = search_max_fleet(
-                server_client, srv.pid, robots_grid, hz_grid, search_duration, attempts=1 if quick else 2,
-                progress=lambda e: say(f"  {e['robots']:>2} x {e['hz']:>4} Hz (attempt {e['attempt']}): "
-                                       f"achieved {e['achieved_hz']:.0f}, p99 {e['rtt_us_p99']:.0f} us, "
-                                       f"timeouts {e['timeouts']} -> {'held' if e['held_p99_5ms'] else 'not held'}"))
-            fleet += entries
+            best_by_mode: dict[str, Any] = {}
+            for batch in (True, False):
+                mode = "batch" if batch else "per_robot"
+                say(f"search ({mode}): robots {robots_grid} x hz {hz_grid}, {search_duration:g} s each")
+                entries, best_by_mode[mode] = search_max_fleet(
+                    server_client, srv.pid, robots_grid, hz_grid, search_duration, attempts=1 if quick else 2,
+                    batch=batch,
+                    progress=lambda e: say(f"  {e['robots']:>2} x {e['hz']:>4} Hz (attempt {e['attempt']}): "
+                                           f"achieved {e['achieved_hz']:.0f}, p99 {e['rtt_us_p99']:.0f} us, "
+                                           f"timeouts {e['timeouts']} -> "
+                                           f"{'held' if e['held_p99_5ms'] else 'not held'}"))
+                fleet += entries
             res["fleet"] = fleet
-            res["max_fleet_at_p99_5ms"] = best
+            res["max_fleet_at_p99_5ms"] = best_by_mode["batch"]
+            res["max_fleet_at_p99_5ms_per_robot"] = best_by_mode["per_robot"]
             res["server_process"] = {"pid": srv.pid, "cpu_s_total": round(cpu_seconds(srv.pid), 2)}
             server_client.close()
             srv.stop()
@@ -705,6 +762,8 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
         "single_p50_ratio": res["ratio_server_to_echo_p50"] <= SINGLE_RATIO_LIMIT,
         "single_p99_1ms": res["server"]["rtt_us_p99"] <= SINGLE_P99_LIMIT_US,
         "ssl_no_timeouts_p99_2ms": res["ssl"]["timeouts"] == 0 and res["ssl"]["rtt_us_p99"] <= SSL_P99_LIMIT_US,
+        "ssl_per_robot_no_timeouts_p99_2ms": (res["ssl_per_robot"]["timeouts"] == 0
+                                               and res["ssl_per_robot"]["rtt_us_p99"] <= SSL_P99_LIMIT_US),
         "goal_16x500": bool(res["max_fleet_at_p99_5ms"]) and
         res["max_fleet_at_p99_5ms"]["predicts_per_s"] >= 16 * 500,
     }

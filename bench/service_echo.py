@@ -2,7 +2,8 @@
 
     python -m bench.service_echo --listen tcp/127.0.0.1:7450 [--prefix ffcomp-echo] [Zenoh flags]
 
-It declares the same predict queryable as the server (``<prefix>/robot/*/predict``) with the same
+It declares the same predict queryables as the server (``<prefix>/robot/*/predict`` and
+``<prefix>/batch/predict``) with the same
 transport settings, decodes each request with schemas.codec and answers a valid PredictReply with
 zero compensation (v_cmd = v_des). So echo-vs-server isolates what the server adds (fleet lookup,
 input checks, model, command history, learning) from Zenoh + msgpack. Observations are not
@@ -37,7 +38,23 @@ def make_handler():
         except codec.MessageError as err:
             query.reply_err(codec.encode(codec.error_of(err)), encoding=encoding)
 
-    return on_query
+    def on_batch(query) -> None:
+        try:
+            items = codec.decode_predict_batch_request(query.payload.to_bytes() if query.payload is not None else None)
+            answers = []
+            for robot, item in items.items():
+                try:
+                    req = codec.check_predict_request_item(robot, item)
+                    v = req["v_des"]
+                    answers.append((robot, codec.encode_predict_reply(req["seq"], req["t"], [0.0] * len(v), v, False,
+                                                                      0, 0, False)))
+                except codec.MessageError as err:
+                    answers.append((robot, codec.encode(codec.error_of(err))))
+            query.reply(query.key_expr, codec.encode_predict_batch_reply(answers), encoding=encoding)
+        except codec.MessageError as err:
+            query.reply_err(codec.encode(codec.error_of(err)), encoding=encoding)
+
+    return on_query, on_batch
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,13 +69,16 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with zenoh.open(conf) as session:
-        queryable = session.declare_queryable(keys.predict_wildcard(args.prefix), make_handler())
+        on_query, on_batch = make_handler()
+        queryables = [session.declare_queryable(keys.predict_wildcard(args.prefix), on_query),
+                      session.declare_queryable(keys.batch_predict_key(args.prefix), on_batch)]
         token = session.liveliness().declare_token(keys.server_token_key(f"echo-{os.getpid()}", args.prefix))
         print(f"echo ready on prefix {args.prefix}", flush=True)
         while not stop.wait(0.2):
             pass
         token.undeclare()
-        queryable.undeclare()
+        for queryable in queryables:
+            queryable.undeclare()
     return 0
 
 

@@ -10,6 +10,10 @@
             bot.observe(v_meas_from_vision)      # stamped with the same clock as predict
         print(client.stats())
 
+    # one AI host driving a fleet: one query and one put per tick for all robots
+    r = client.predict_batch({"ssl-1": v1, "ssl-2": v2})          # {robot id: PredictResult}
+    client.observe_batch({"ssl-1": m1, "ssl-2": m2})
+
 Control-loop guarantees
 -----------------------
 * ``predict`` and ``observe`` never raise. A predict that times out, gets an error reply, a reply
@@ -255,6 +259,20 @@ class RobotClient:
                       extra: Sequence[float] | None = None, t: float | None = None) -> PendingPredict:
         """Send a predict without waiting for it; ``.result()`` later. Lets one thread keep queries
         for many robots in flight at once (:meth:`CompensationClient.predict_many`). Never raises."""
+        prep = self._prepare(v_des, a_des, extra, t)
+        if type(prep) is PredictResult:
+            return PendingPredict(self, prep.seq, prep.t, [], None, time.perf_counter(), prep)
+        seq, t, v, payload = prep
+        try:
+            sent = time.perf_counter()
+            handler = self._querier.get(payload=payload, encoding=_ENC_MSGPACK)
+            return PendingPredict(self, seq, t, v, handler, sent)
+        except Exception as exc:
+            return self._pending_fallback(seq, t, v_des, Fallback.INTERNAL, f"{type(exc).__name__}: {exc}")
+
+    def _prepare(self, v_des: Any, a_des: Any, extra: Any, t: float | None
+                 ) -> PredictResult | tuple[int, float, list[float], bytes]:
+        """Next seq, checked inputs and the request bytes; or the fallback when nothing may be sent."""
         seq = self._seq
         try:
             self._seq = seq + 1
@@ -262,10 +280,10 @@ class RobotClient:
             if t is None:
                 t = self._clock()
             if self._closed:
-                return self._pending_fallback(seq, float(t), v_des, Fallback.CLOSED, "client is closed")
+                return self._fallback(seq, float(t), v_des, Fallback.CLOSED, "client is closed")
             if self._backoff_until and time.perf_counter() < self._backoff_until:
-                return self._pending_fallback(seq, float(t), v_des, Fallback.BACKOFF,
-                                              f"{self._timeouts_in_row} timeouts in a row: pausing queries")
+                return self._fallback(seq, float(t), v_des, Fallback.BACKOFF,
+                                      f"{self._timeouts_in_row} timeouts in a row: pausing queries")
             try:
                 t = float(t)
                 if not math.isfinite(t):
@@ -275,15 +293,11 @@ class RobotClient:
                 self._prev_v, self._prev_t = v, t
                 ex = None if extra is None else _floats(extra, "extra")
             except (TypeError, ValueError) as exc:
-                return self._pending_fallback(seq, t if isinstance(t, float) else math.nan, v_des,
-                                              Fallback.BAD_INPUT, str(exc))
-            payload = codec.encode_predict_request(t, seq, v, a, ex)
-            sent = time.perf_counter()
-            handler = self._querier.get(payload=payload, encoding=_ENC_MSGPACK)
-            return PendingPredict(self, seq, t, v, handler, sent)
+                return self._fallback(seq, t if isinstance(t, float) else math.nan, v_des, Fallback.BAD_INPUT, str(exc))
+            return seq, t, v, codec.encode_predict_request(t, seq, v, a, ex)
         except Exception as exc:
-            return self._pending_fallback(seq, t if isinstance(t, float) else math.nan, v_des,
-                                          Fallback.INTERNAL, f"{type(exc).__name__}: {exc}")
+            return self._fallback(seq, t if isinstance(t, float) else math.nan, v_des,
+                                  Fallback.INTERNAL, f"{type(exc).__name__}: {exc}")
 
     def _derive_acc(self, v: list[float], t: float) -> list[float]:
         prev = self._prev_v
@@ -312,6 +326,10 @@ class RobotClient:
             msg = codec.decode_predict_reply(sample.payload.to_bytes())
         except MessageError as err:
             return self._fallback(seq, t, v, Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt=rtt)
+        return self._accept(seq, t, v, msg, rtt)
+
+    def _accept(self, seq: int, t: float, v: list[float], msg: Mapping[str, Any], rtt: float) -> PredictResult:
+        """A valid PredictReply that came in time: use it if it answers this request."""
         if msg["seq"] != seq or len(msg["v_cmd"]) != len(v):
             return self._fallback(seq, t, v, Fallback.BAD_REPLY,
                                   f"reply seq {msg['seq']} / {len(msg['v_cmd'])} axes does not answer "
@@ -334,6 +352,10 @@ class RobotClient:
             e = codec.decode_error_reply(raw)
         except MessageError:
             return self._fallback(seq, t, v, Fallback.BAD_REPLY, f"unreadable error reply {raw[:60]!r}", rtt=rtt)
+        return self._refuse(seq, t, v, e, rtt)
+
+    def _refuse(self, seq: int, t: float, v: list[float], e: Mapping[str, Any], rtt: float) -> PredictResult:
+        """The server answered with an ErrorReply: fall back, remember its code."""
         code = e["code"]
         self._timeouts_in_row = 0  # the server answers: no reason to back off
         self.stats.error_codes[code] = self.stats.error_codes.get(code, 0) + 1
@@ -450,6 +472,7 @@ class CompensationClient:
         self._owns_session, self.session = self._open(config_or_session)
         self._lock = threading.Lock()
         self._robots: dict[str, RobotClient] = {}
+        self._batch: tuple[Any, Any] | None = None  # batch querier and publisher, declared on first use
         self._closed = False
         self._alive_servers: set[str] = set()
         # Channels, not callbacks: no Python thread; drained when asked (server_available, stats).
@@ -501,6 +524,128 @@ class CompensationClient:
             t = self.clock()
         pending = [(rid, self.robot(rid).predict_begin(v, t=t)) for rid, v in v_des.items()]
         return {rid: p.result() for rid, p in pending}
+
+    def predict_batch(self, v_des: Mapping[str, Sequence[float]], t: float | None = None, *,
+                      a_des: Mapping[str, Sequence[float] | None] | None = None,
+                      extra: Mapping[str, Sequence[float] | None] | None = None) -> dict[str, PredictResult]:
+        """Predict for several robots in ONE query (``<prefix>/batch/predict``): one round trip and one
+        server wake-up per tick, the cheapest way for one AI host to drive a fleet. Each robot keeps
+        its own seq, a_des derivation, stats and fallbacks, exactly as with :meth:`RobotClient.predict`;
+        a robot the server refuses falls back alone. One stamp ``t`` (default: now) for all.
+        Never raises for valid robot ids (an invalid id raises ClientConfigError)."""
+        if t is None:
+            t = self.clock()
+        a_des = a_des or {}
+        extra = extra or {}
+        results: dict[str, PredictResult] = {}
+        sent_items: list[tuple[RobotClient, int, float, list[float]]] = []
+        payloads: list[tuple[str, bytes]] = []
+        for rid, v in v_des.items():
+            bot = self.robot(rid)
+            prep = bot._prepare(v, a_des.get(rid), extra.get(rid), t)
+            if type(prep) is PredictResult:
+                results[rid] = prep
+                continue
+            seq, tt, vv, payload = prep
+            sent_items.append((bot, seq, tt, vv))
+            payloads.append((rid, payload))
+        if sent_items:
+            results.update(self._send_batch(sent_items, payloads))
+        return {rid: results[rid] for rid in v_des}
+
+    def _send_batch(self, items: list[tuple["RobotClient", int, float, list[float]]],
+                    payloads: list[tuple[str, bytes]]) -> dict[str, PredictResult]:
+        def every(reason: str, detail: str, rtt: float | None = None) -> dict[str, PredictResult]:
+            return {b.robot_id: b._fallback(seq, t, v, reason, detail, rtt=rtt) for b, seq, t, v in items}
+
+        try:
+            querier = self._batch_entities()[0]
+            sent = time.perf_counter()
+            handler = querier.get(payload=codec.encode_predict_batch_request(payloads), encoding=_ENC_MSGPACK)
+            try:
+                reply = handler.recv()
+            except zenoh.ZError:
+                if self._closed:
+                    return every(Fallback.CLOSED, "client is closed")
+                return every(Fallback.NO_SERVER, "no server answers the batch predict key")
+            rtt = time.perf_counter() - sent
+            if reply.ok is None:
+                return {b.robot_id: b._error_fallback(seq, t, v, reply.err, rtt) for b, seq, t, v in items}
+            if rtt > self.timeout:
+                return every(Fallback.TIMEOUT, f"reply after {rtt * 1e3:.2f} ms > timeout {self.timeout * 1e3:.2f} ms",
+                             rtt)
+            try:
+                answers = codec.decode_predict_batch_reply(reply.ok.payload.to_bytes())
+            except MessageError as err:
+                return every(Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt)
+            out: dict[str, PredictResult] = {}
+            for bot, seq, t, v in items:
+                item = answers.get(bot.robot_id)
+                try:
+                    if item is None:
+                        raise MessageError("bad_field", f"the batch reply has no answer for robot {bot.robot_id}")
+                    ok, msg = codec.check_reply_item(bot.robot_id, item)
+                except MessageError as err:
+                    out[bot.robot_id] = bot._fallback(seq, t, v, Fallback.BAD_REPLY, f"{err.code}: {err.message}",
+                                                      rtt=rtt)
+                    continue
+                out[bot.robot_id] = bot._accept(seq, t, v, msg, rtt) if ok else bot._refuse(seq, t, v, msg, rtt)
+            return out
+        except Exception as exc:  # the control loop must never see an exception
+            return every(Fallback.INTERNAL, f"{type(exc).__name__}: {exc}")
+
+    def observe_batch(self, v_meas: Mapping[str, Sequence[float]], t: float | Mapping[str, float] | None = None,
+                      seq: Mapping[str, int] | None = None) -> int:
+        """Publish several robots' measurements in ONE put (``<prefix>/batch/observe``). ``t``: one
+        stamp for all, or one per robot (default: now). Returns how many robots' measurements were
+        sent; a robot whose input is bad is left out and counted as an observe failure. Never raises
+        for valid robot ids."""
+        if t is None:
+            t = self.clock()
+        items: list[tuple[str, bytes]] = []
+        bots: list[RobotClient] = []
+        for rid, vm in v_meas.items():
+            bot = self.robot(rid)
+            bot.stats.observes += 1
+            try:
+                tt = float(t[rid] if isinstance(t, Mapping) else t)
+                s = None if seq is None else seq.get(rid)
+                if not math.isfinite(tt) or (s is not None and (int(s) != s or s < 0)):
+                    raise ValueError("t must be finite and seq an integer >= 0")
+                items.append((rid, codec.encode_observe(tt, _floats(vm, "v_meas"), None if s is None else int(s))))
+                bots.append(bot)
+            except Exception:
+                bot.stats.observe_failures += 1
+        if not items:
+            return 0
+        try:
+            if self._closed:
+                raise ClientConfigError("client is closed")
+            self._batch_entities()[1].put(codec.encode_observe_batch(items))
+            return len(items)
+        except Exception:
+            for bot in bots:
+                bot.stats.observe_failures += 1
+            return 0
+
+    def _batch_entities(self) -> tuple[Any, Any]:
+        """The batch querier and publisher, declared on first use (same QoS as the per-robot ones)."""
+        ents = self._batch
+        if ents is None:
+            with self._lock:
+                if self._closed:
+                    raise ClientConfigError("client is closed")
+                if self._batch is None:
+                    self._batch = (
+                        self.session.declare_querier(
+                            keys.batch_predict_key(self.prefix), timeout=self.timeout, express=self.express,
+                            priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=zenoh.CongestionControl.DROP),
+                        self.session.declare_publisher(
+                            keys.batch_observe_key(self.prefix), encoding=_ENC_MSGPACK, express=self.observe_express,
+                            priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.DROP),
+                    )
+                ents = self._batch
+        return ents
 
     @property
     def robots(self) -> list[str]:
@@ -613,7 +758,7 @@ class CompensationClient:
             robots = list(self._robots.values())
         for bot in robots:
             bot._close()
-        for entity in (self._liveliness, self._errors):
+        for entity in (self._liveliness, self._errors, *(self._batch or ())):
             try:
                 entity.undeclare()
             except Exception:

@@ -298,6 +298,22 @@ def check_observe(m: Any) -> None:
     raise AssertionError("fast and generic observe checks disagree")  # pragma: no cover
 
 
+MAX_BATCH = 64  # robots per batch message
+
+
+def robot_map(x: Any, path: str) -> None:
+    """The envelope of a batch: 1..MAX_BATCH robot ids, each mapped to a map (the item is checked
+    on its own, as its own message kind, so that one bad robot does not fail the others)."""
+    if type(x) is not dict:
+        fail(path, "must be a map of robot id to message", x)
+    if not 1 <= len(x) <= MAX_BATCH:
+        fail(path, f"must name 1 to {MAX_BATCH} robots", f"{len(x)} robots")
+    for rid, item in x.items():
+        robot_id(rid, f"{path} key")
+        if type(item) is not dict:
+            fail(f"{path}.{rid}", "must be a map", item)
+
+
 VALIDATORS: dict[str, Callable[[Any], None]] = {
     "predict_request": check_predict_request,
     "predict_reply": message(
@@ -353,6 +369,9 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
         {"compensating": boolean, "learner_summary": open_object},
     ),
     "event": message({"event": event_name}, {"message": string, "detail": open_object}),
+    "predict_batch_request": message({"requests": robot_map}),
+    "predict_batch_reply": message({"replies": robot_map}),
+    "observe_batch": message({"observations": robot_map}),
 }
 
 

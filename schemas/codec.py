@@ -215,10 +215,7 @@ def encode_predict_reply(seq: int, t: float, delta_v: list[float], v_cmd: list[f
     """The PredictReply's msgpack bytes in one call (the server's hot path): the same bytes as
     ``encode(predict_reply(...))`` when given what that would hold (lists of floats, plain ints and
     bools), at about a third of the cost (the thread's Packer is reused, no ``default`` hook runs)."""
-    pack = getattr(_local, "pack", None)
-    if pack is None:
-        pack = _local.pack = msgpack.Packer(use_bin_type=True).pack
-    return pack({
+    return _packer()({
         "v": VERSION, "seq": seq, "t": t, "delta_v": delta_v, "v_cmd": v_cmd, "compensating": compensating,
         "model": {"samples": samples, "model_size": model_size, "frozen": frozen},
     })
@@ -251,6 +248,119 @@ def error_of(err: MessageError) -> ErrorReply:
 
 def encode_error(code: str, message: str, seq: int | None = None) -> bytes:
     return encode(error_reply(code, message, seq))  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- batches (one AI host, many robots)
+_check_predict_batch_request = VALIDATORS["predict_batch_request"]
+_check_predict_batch_reply = VALIDATORS["predict_batch_reply"]
+_check_observe_batch = VALIDATORS["observe_batch"]
+
+
+def _decode_batch(data: Any, check: Any, field: str) -> dict[str, dict[str, Any]]:
+    msg = unpack(data)
+    check(msg)
+    return msg[field]
+
+
+def decode_predict_batch_request(data: Any) -> dict[str, dict[str, Any]]:
+    """PredictBatchRequest bytes -> {robot id: item}. Only the envelope is checked here: check each
+    item with :func:`check_predict_request_item` so that one bad robot does not fail the rest."""
+    return _decode_batch(data, _check_predict_batch_request, "requests")
+
+
+def decode_predict_batch_reply(data: Any) -> dict[str, dict[str, Any]]:
+    """PredictBatchReply bytes -> {robot id: item}; check items with :func:`check_reply_item`."""
+    return _decode_batch(data, _check_predict_batch_reply, "replies")
+
+
+def decode_observe_batch(data: Any) -> dict[str, dict[str, Any]]:
+    """ObserveBatch bytes -> {robot id: item}; check items with :func:`check_observe_item`."""
+    return _decode_batch(data, _check_observe_batch, "observations")
+
+
+def _item_error(err: MessageError, robot: str, msg: Any) -> MessageError:
+    field = f"{robot}.{err.field}" if err.field else robot
+    return MessageError(err.code, f"robot {robot}: {err.message}", field=field, seq=_seq_of(msg))
+
+
+def check_predict_request_item(robot: str, item: Any) -> PredictRequest:
+    """One robot's item of a PredictBatchRequest, checked as a PredictRequest (MessageError names the robot)."""
+    try:
+        _check_predict_request(item)
+    except MessageError as err:
+        raise _item_error(err, robot, item) from None
+    if type(item["seq"]) is not int:
+        item["seq"] = int(item["seq"])
+    return item  # type: ignore[return-value]
+
+
+def check_observe_item(robot: str, item: Any) -> Observe:
+    try:
+        _check_observe(item)
+    except MessageError as err:
+        raise _item_error(err, robot, item) from None
+    s = item.get("seq")
+    if s is not None and type(s) is not int:
+        item["seq"] = int(s)
+    return item  # type: ignore[return-value]
+
+
+def check_reply_item(robot: str, item: Any) -> tuple[bool, dict[str, Any]]:
+    """One robot's item of a PredictBatchReply: (True, PredictReply) or (False, ErrorReply)."""
+    kind = "error_reply" if type(item) is dict and "code" in item else "predict_reply"
+    try:
+        validate(kind, item)
+    except MessageError as err:
+        raise _item_error(err, robot, item) from None
+    if type(item.get("seq")) is float:
+        item["seq"] = int(item["seq"])
+    return kind == "predict_reply", item
+
+
+def _packer() -> Any:
+    pack = getattr(_local, "pack", None)
+    if pack is None:
+        pack = _local.pack = msgpack.Packer(use_bin_type=True).pack
+    return pack
+
+
+def _batch_bytes(field: str, items: list[tuple[str, bytes]]) -> bytes:
+    # {"v": 1, field: {id: item, ...}}: a msgpack map is its header and then its keys and values
+    # back to back, so per-robot bytes already encoded (and recorded) are joined, not re-encoded.
+    pack = _packer()
+    parts = [b"\x82", pack("v"), pack(VERSION), pack(field), _map_header(len(items))]
+    for robot, item in items:
+        parts.append(pack(robot))
+        parts.append(item)
+    return b"".join(parts)
+
+
+def _map_header(n: int) -> bytes:
+    if n < 16:
+        return bytes((0x80 | n,))
+    if n < 1 << 16:
+        return b"\xde" + n.to_bytes(2, "big")
+    return b"\xdf" + n.to_bytes(4, "big")
+
+
+def encode_predict_batch_reply(items: list[tuple[str, bytes]]) -> bytes:
+    """PredictBatchReply from (robot id, that robot's PredictReply or ErrorReply bytes) pairs."""
+    return _batch_bytes("replies", items)
+
+
+def encode_predict_batch_request(items: list[tuple[str, bytes]]) -> bytes:
+    """PredictBatchRequest from (robot id, that robot's PredictRequest bytes) pairs."""
+    return _batch_bytes("requests", items)
+
+
+def encode_observe_batch(items: list[tuple[str, bytes]]) -> bytes:
+    """ObserveBatch from (robot id, that robot's Observe bytes) pairs."""
+    return _batch_bytes("observations", items)
+
+
+def encode_item(item: dict[str, Any]) -> bytes:
+    """One batch item's bytes, as the same message sent alone would have (what the recorder keeps)."""
+    return _packer()(item)
 
 
 # --------------------------------------------------------------------------- JSON (admin, fleet)
@@ -286,6 +396,9 @@ __all__ = [
     "decode_predict_request", "decode_predict_reply", "decode_observe", "decode_error_reply",
     "predict_request", "encode_predict_request", "predict_reply", "encode_predict_reply", "observe", "encode_observe",
     "error_reply", "error_of", "encode_error", "encode_json", "decode_json",
+    "decode_predict_batch_request", "decode_predict_batch_reply", "decode_observe_batch",
+    "check_predict_request_item", "check_observe_item", "check_reply_item",
+    "encode_predict_batch_request", "encode_predict_batch_reply", "encode_observe_batch", "encode_item",
 ]
 
 

@@ -5,6 +5,8 @@
     <prefix>/robot/<id>/errors         publisher   ErrorReply for a malformed Observe
     <prefix>/robot/<id>/admin/<op>     queryable   JSON AdminInfo | AdminAck | AdminConfig
     <prefix>/fleet                     queryable   JSON FleetListing
+    <prefix>/batch/predict             queryable   PredictBatchRequest -> PredictBatchReply | ErrorReply
+    <prefix>/batch/observe             subscriber  ObserveBatch
     <prefix>/server/<server-id>        liveliness token
 """
 from __future__ import annotations
@@ -74,6 +76,15 @@ def fleet_key(prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/fleet"
 
 
+def batch_predict_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """One query, many robots' predicts (an AI host driving a fleet: one round trip per tick)."""
+    return f"{prefix}/batch/predict"
+
+
+def batch_observe_key(prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/batch/observe"
+
+
 def server_token_key(server_id: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/server/{check_server_id(server_id)}"
 
@@ -120,6 +131,7 @@ __all__ = [
     "DEFAULT_PREFIX", "ROBOT_ID_PATTERN", "ADMIN_OPS", "ENC_MSGPACK", "ENC_JSON",
     "is_robot_id", "check_robot_id", "check_prefix", "check_server_id",
     "robot_key", "predict_key", "observe_key", "errors_key", "admin_key", "fleet_key", "server_token_key",
+    "batch_predict_key", "batch_observe_key",
     "predict_wildcard", "observe_wildcard", "admin_wildcard", "errors_wildcard", "server_wildcard",
     "split_robot_key",
 ]

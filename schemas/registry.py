@@ -7,7 +7,7 @@ from functools import lru_cache
 from importlib import resources
 from typing import Any
 
-# message name -> schema file stem; also the MCAP record kinds of WIRE.md's Recorder interface.
+# message name -> schema file stem (the MCAP record kinds are a subset: service/recording/layout.py).
 SCHEMA_NAMES: tuple[str, ...] = (
     "predict_request",
     "predict_reply",
@@ -20,6 +20,9 @@ SCHEMA_NAMES: tuple[str, ...] = (
     "sample",
     "summary",
     "event",
+    "predict_batch_request",
+    "predict_batch_reply",
+    "observe_batch",
 )
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -92,7 +93,11 @@ def serve_main(argv: list[str]) -> int:
         server = Server(fleet, zconf, prefix=args.prefix, server_id=server_id,
                         recorder=persist.open_recorder(), snapshot_hook=persist.snapshot_hook)
         persist.attach(server)  # restore models (snapshots + logs), hooks, periodic snapshots
-        server.run(stop)
+        # Everything that exists once the server is up (modules, compiled kernels, restored models)
+        # lives as long as the process: out of the cyclic collector's reach, a full collection no
+        # longer walks it. Measured at 11 x 100 Hz: two 26-35 ms stalls (timeouts) per 30 s before,
+        # none after.
+        server.run(stop, on_started=gc.freeze)
     except Exception as exc:  # e.g. the listen endpoint is taken
         log.error("server failed: %s: %s", type(exc).__name__, exc)
         return 1

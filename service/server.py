@@ -20,8 +20,9 @@ from typing import Any, Callable
 import zenoh
 
 from schemas import keys
-from schemas.codec import (decode_observe, decode_predict_request, encode, encode_json, encode_predict_reply,
-                           error_of, error_reply)
+from schemas.codec import (check_observe_item, check_predict_request_item, decode_observe, decode_observe_batch,
+                           decode_predict_batch_request, decode_predict_request, encode, encode_item, encode_json,
+                           encode_predict_batch_reply, encode_predict_reply, error_of, error_reply)
 from schemas.errors import MessageError
 from service.config import FleetConfig
 from service.hooks import NullRecorder, Recorder, SnapshotHook
@@ -34,6 +35,10 @@ log = logging.getLogger("ffcomp.server")
 KEY_CACHE = 65_536  # distinct keys remembered; beyond that they are parsed on every message
 ENC_MSGPACK = zenoh.Encoding(keys.ENC_MSGPACK)
 ENC_JSON = zenoh.Encoding(keys.ENC_JSON)
+
+
+def _internal(what: str, exc: Exception) -> MessageError:
+    return MessageError("internal", f"{what} failed: {type(exc).__name__}: {exc}"[:300])
 
 
 def default_server_id() -> str:
@@ -83,6 +88,8 @@ class Server:
         self._entities = [
             s.declare_queryable(keys.predict_wildcard(p), self._on_predict),
             s.declare_subscriber(keys.observe_wildcard(p), self._on_observe),
+            s.declare_queryable(keys.batch_predict_key(p), self._on_predict_batch),
+            s.declare_subscriber(keys.batch_observe_key(p), self._on_observe_batch),
             s.declare_queryable(keys.admin_wildcard(p), self._on_admin),
             s.declare_queryable(keys.fleet_key(p), self._on_fleet),
             s.declare_queryable(f"{keys.server_token_key(self.server_id, p)}/stats", self._on_stats),
@@ -127,9 +134,12 @@ class Server:
         log.info("predict handler time (us): wall %s, cpu %s", self.predict_time.summary_us(),
                  self.predict_cpu.summary_us())
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: threading.Event, on_started: Callable[[], None] | None = None) -> None:
+        """Serve until ``stop`` is set; ``on_started`` runs once everything is declared."""
         try:
             self.start()
+            if on_started is not None:
+                on_started()
             while not stop.wait(0.5):
                 pass
         finally:
@@ -175,6 +185,31 @@ class Server:
         return robot
 
     # ------------------------------------------------------------------ predict
+    def _predict(self, robot: str, req: dict[str, Any]) -> tuple[RobotSlot, Any, list[float], bytes]:
+        """One robot's prediction: (slot, state, Δv, reply bytes). Raises MessageError; changes nothing."""
+        slot = self.fleet.get(robot)
+        if slot is None:  # first contact: check against the class before creating the robot
+            state = state_from(self.config.class_for(robot), robot, req)
+            slot = self._robot(robot)
+        else:
+            state = slot.state_from(req)
+        pub = slot.published  # one read: an immutable, complete model
+        delta_v, v_cmd, compensating = pub.comp.predict_lists(state)
+        reply = encode_predict_reply(req["seq"], req["t"], delta_v, v_cmd, compensating, pub.n, pub.model_size,
+                                     pub.frozen)
+        return slot, state, delta_v, reply
+
+    def _after_predict(self, slot: RobotSlot, req: dict[str, Any], state: Any, delta_v: list[float],
+                       raw: bytes | None, reply: bytes) -> None:
+        """After the reply left: count, remember the command, record both messages."""
+        slot.counters.predicts += 1
+        self.worker.push_command(slot, (req["t"], req["seq"], state, delta_v))
+        if self._recording:
+            now = time.time_ns()
+            # the wire bytes as they were: the recorder need not encode them again (issue 5)
+            self.recorder.record("predict_request", slot.robot, raw if raw is not None else encode_item(req), now)
+            self.recorder.record("predict_reply", slot.robot, reply, now)
+
     def _on_predict(self, query: Any) -> None:
         t0 = time.perf_counter_ns()
         c0 = time.thread_time_ns()
@@ -185,36 +220,61 @@ class Server:
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else None
             req = decode_predict_request(raw)
-            slot = self.fleet.get(robot)
-            if slot is None:  # first contact: check against the class before creating the robot
-                state = state_from(self.config.class_for(robot), robot, req)
-                slot = self._robot(robot)
-            else:
-                state = slot.state_from(req)
-            pub = slot.published  # one read: an immutable, complete model
-            delta_v, v_cmd, compensating = pub.comp.predict_lists(state)
-            seq = req["seq"]
-            t = req["t"]
-            reply_bytes = encode_predict_reply(seq, t, delta_v, v_cmd, compensating, pub.n, pub.model_size, pub.frozen)
-            query.reply(key, reply_bytes, encoding=ENC_MSGPACK)
-            slot.counters.predicts += 1
-            self.worker.push_command(slot, (t, seq, state, delta_v))
-            if self._recording:
-                now = time.time_ns()
-                # the wire bytes as they were: the recorder need not encode them again (issue 5)
-                self.recorder.record("predict_request", robot, raw, now)
-                self.recorder.record("predict_reply", robot, reply_bytes, now)
+            slot, state, delta_v, reply = self._predict(robot, req)
+            query.reply(key, reply, encoding=ENC_MSGPACK)
+            self._after_predict(slot, req, state, delta_v, raw, reply)
         except MessageError as err:
             self._count_error(robot, "predict_errors", err)
             self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
         except Exception as exc:
             log.exception("predict failed")
-            err = MessageError("internal", f"predict failed: {type(exc).__name__}: {exc}"[:300])
+            err = _internal("predict", exc)
             self._count_error(robot, "predict_errors", err)
             self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
         finally:
             self.predict_cpu.add(time.thread_time_ns() - c0)
             self.predict_time.add(time.perf_counter_ns() - t0)
+
+    def _on_predict_batch(self, query: Any) -> None:
+        """Many robots in one query: each robot is answered (or refused) on its own, one reply."""
+        t0 = time.perf_counter_ns()
+        c0 = time.thread_time_ns()
+        try:
+            payload = query.payload
+            items = decode_predict_batch_request(payload.to_bytes() if payload is not None else None)
+            answers: list[tuple[str, bytes]] = []
+            done: list[tuple[RobotSlot, dict[str, Any], Any, list[float], bytes]] = []
+            for robot, item in items.items():
+                try:
+                    req = check_predict_request_item(robot, item)
+                    slot, state, delta_v, reply = self._predict(robot, req)
+                    answers.append((robot, reply))
+                    done.append((slot, req, state, delta_v, reply))
+                # Nothing may keep the exception past its except block: its traceback holds this frame
+                # and with it the query, and Zenoh delivers the reply only when the query is dropped.
+                except MessageError as exc:
+                    answers.append((robot, self._refused(robot, exc)))
+                except Exception as exc:
+                    log.exception("batch predict for %s failed", robot)
+                    answers.append((robot, self._refused(robot, _internal("predict", exc))))
+            query.reply(str(query.key_expr), encode_predict_batch_reply(answers), encoding=ENC_MSGPACK)
+            for slot, req, state, delta_v, reply in done:
+                self._after_predict(slot, req, state, delta_v, None, reply)
+        except MessageError as err:  # the envelope itself is malformed: nothing was predicted
+            self._count_error(None, "predict_errors", err)
+            self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
+        except Exception as exc:
+            log.exception("batch predict failed")
+            err = _internal("batch predict", exc)
+            self._count_error(None, "predict_errors", err)
+            self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
+        finally:
+            self.predict_cpu.add(time.thread_time_ns() - c0)
+            self.predict_time.add(time.perf_counter_ns() - t0)
+
+    def _refused(self, robot: str, err: MessageError) -> bytes:
+        self._count_error(robot, "predict_errors", err)
+        return encode(error_of(err))
 
     @staticmethod
     def _reply_err(query: Any, payload: bytes, encoding: Any) -> None:
@@ -224,33 +284,52 @@ class Server:
             log.exception("reply_err failed")
 
     # ------------------------------------------------------------------ observe
+    def _observe(self, robot: str, obs: dict[str, Any], raw: bytes | None) -> None:
+        slot = self.fleet.get(robot)
+        if slot is None:
+            check_observe(self.config.class_for(robot), robot, obs)
+            slot = self._robot(robot)
+        else:
+            slot.check_observe(obs)
+        slot.counters.observes += 1
+        self.worker.push_observe(slot, obs)
+        if self._recording:
+            self.recorder.record("observe", robot, raw if raw is not None else encode_item(obs), time.time_ns())
+
     def _on_observe(self, sample: Any) -> None:
         t0 = time.perf_counter_ns()
         robot = None
         try:
             robot = self._robot_id(str(sample.key_expr))
             raw = sample.payload.to_bytes()
-            obs = decode_observe(raw)
-            slot = self.fleet.get(robot)
-            if slot is None:
-                check_observe(self.config.class_for(robot), robot, obs)
-                slot = self._robot(robot)
-            else:
-                slot.check_observe(obs)
-            slot.counters.observes += 1
-            self.worker.push_observe(slot, obs)
-            if self._recording:
-                self.recorder.record("observe", robot, raw, time.time_ns())
-        except MessageError as err:
-            self._count_error(robot, "observe_errors", err)
-            self._publish_error(robot, err)
+            self._observe(robot, decode_observe(raw), raw)
         except Exception as exc:
-            log.exception("observe failed")
-            err = MessageError("internal", f"observe failed: {type(exc).__name__}: {exc}"[:300])
-            self._count_error(robot, "observe_errors", err)
-            self._publish_error(robot, err)
+            self._observe_failed(robot, exc)
         finally:
             self.observe_time.add(time.perf_counter_ns() - t0)
+
+    def _on_observe_batch(self, sample: Any) -> None:
+        t0 = time.perf_counter_ns()
+        try:
+            items = decode_observe_batch(sample.payload.to_bytes())
+            for robot, item in items.items():
+                try:
+                    self._observe(robot, check_observe_item(robot, item), None)
+                except Exception as exc:  # this robot's measurement only; the others go on
+                    self._observe_failed(robot, exc)
+        except Exception as exc:  # the envelope: no robot to address the error to
+            self._observe_failed(None, exc)
+        finally:
+            self.observe_time.add(time.perf_counter_ns() - t0)
+
+    def _observe_failed(self, robot: str | None, exc: Exception) -> None:
+        if isinstance(exc, MessageError):
+            err = exc
+        else:
+            log.exception("observe failed")
+            err = _internal("observe", exc)
+        self._count_error(robot, "observe_errors", err)
+        self._publish_error(robot, err)
 
     def _publish_error(self, robot: str | None, err: MessageError) -> None:
         """Puts cannot be answered: a malformed Observe is reported on <prefix>/robot/<id>/errors."""

@@ -8,7 +8,7 @@ SOGP: RBF l = 0.5, amplitude 1, noise 0.1, ε = 1e-3, capacity 100. RLS: δ = 1,
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -148,9 +148,12 @@ def ssl_run(
 def tracked_run(
     controller: str, traj: Trajectory, ramp: Ramp, use_imu: bool, seed: int | np.random.SeedSequence,
     backend: Backend | None = None, robot_id: str = "tracker0", link: TrackedLink = TrackedLink(),
+    plant_params: TrackedParams | None = None,
 ) -> Run:
+    """plant_params overrides the robot's parameters (diagnostics only, e.g. the ramp's oracle); its
+    dt and ramp are replaced by the trajectory's and the given ramp so the two cannot disagree."""
     rng = np.random.default_rng(seed)
-    plant = TrackedRobot(TrackedParams(dt=traj.dt, ramp=ramp))
+    plant = TrackedRobot(replace(plant_params or TrackedParams(), dt=traj.dt, ramp=ramp))
     n_cmd, n_meas = round(link.cmd_delay / traj.dt), round(link.meas_delay / traj.dt)
     robot = RobotSide(plant, traj.dt, n_cmd, n_meas, rng, link.sigma_xy, link.sigma_theta, link.sigma_imu, imu=True)
     driver = TrackedDriver(traj, use_imu)

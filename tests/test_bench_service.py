@@ -38,8 +38,10 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
 
     fleet = res["fleet"]
     assert fleet[0]["case"] == "ssl" and (fleet[0]["robots"], fleet[0]["hz"]) == (11, 100)
-    assert res["ssl"] == fleet[0]
-    assert len(fleet) >= 2 and {e["case"] for e in fleet[1:]} == {"search"}
+    assert res["ssl"] == fleet[0] and fleet[0]["mode"] == "batch"
+    assert res["ssl_per_robot"] == fleet[1] and fleet[1]["mode"] == "per_robot"
+    assert len(fleet) >= 4 and {e["case"] for e in fleet[2:]} == {"search"}
+    assert {e["mode"] for e in fleet[2:]} == {"batch", "per_robot"}
     for e in fleet:
         assert FLEET_KEYS <= set(e)
         assert all(_finite(e[k]) for k in FLEET_KEYS), e
@@ -48,22 +50,27 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
         assert e["predicts"] > 0 and 0 < e["observes"] <= e["predicts"]
         assert e["errors"] == 0
         assert e["learned"] > 0 and e["dropped"] >= 0  # learning was on
-    best = res["max_fleet_at_p99_5ms"]
-    if best is not None:
-        held = [e for e in fleet[1:] if e["held_p99_5ms"]]
-        assert (best["robots"], best["hz"]) in {(e["robots"], e["hz"]) for e in held}
-        assert best["predicts_per_s"] == best["robots"] * best["hz"]
-    assert set(res["targets"]) == {"single_p50_ratio", "single_p99_1ms", "ssl_no_timeouts_p99_2ms", "goal_16x500"}
+    for key, mode in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per_robot")):
+        best = res[key]
+        if best is not None:
+            held = [e for e in fleet[2:] if e["held_p99_5ms"] and e["mode"] == mode]
+            assert best["mode"] == mode
+            assert (best["robots"], best["hz"]) in {(e["robots"], e["hz"]) for e in held}
+            assert best["predicts_per_s"] == best["robots"] * best["hz"]
+    assert set(res["targets"]) == {"single_p50_ratio", "single_p99_1ms", "ssl_no_timeouts_p99_2ms",
+                                   "ssl_per_robot_no_timeouts_p99_2ms", "goal_16x500"}
 
     qos = res["qos"]
     for name in ("express", "no_express"):
         assert all(_finite(v) and v > 0 for v in qos[name].values())
-    assert res["echo_ssl"]["robots"] == 11 and res["echo_ssl"]["errors"] == 0
+    for key, mode in (("echo_ssl", "per_robot"), ("echo_ssl_batch", "batch")):
+        assert res[key]["robots"] == 11 and res[key]["errors"] == 0 and res[key]["mode"] == mode
     ro = res["recording_overhead"]
-    for name in ("record", "no_record"):
+    for name in ("record", "no_record", "record_batch", "no_record_batch"):
         v = ro[name]
         assert _finite(v["server_cpu_us_per_msg"]) and v["server_cpu_us_per_msg"] > 0 and v["learned"] > 0
     assert ro["variants"] == {"no_record": ["--no-record"], "record": []}
-    assert _finite(ro["overhead_fraction"]) and isinstance(ro["met"], bool)
+    for suffix in ("", "_batch"):
+        assert _finite(ro["overhead_fraction" + suffix]) and isinstance(ro["met" + suffix], bool)
     m = res["machine"]
     assert m["cpus"] >= 1 and len(m["loadavg"]) == 3

@@ -69,3 +69,28 @@ def test_unknown_experiment_is_a_clear_error(capsys):
         ffcomp(["experiment", "nosuch"])
     assert exc.value.code == 2
     assert "invalid choice: 'nosuch'" in capsys.readouterr().err
+
+
+def test_ramp_quick_splits_the_drift_and_the_imu_learner_reaches_the_oracle():
+    from sim.experiments import ramp
+    from sim.experiments.common import Options
+
+    res = ramp.run(Options(quick=True))
+    for rows in [*res["results"].values(), [res["oracle"], res["flat_none"]]]:
+        for r in rows:  # the along-body and across-body parts add up to the displacement
+            assert r["drift_longitudinal_downhill_m"] + r["drift_lateral_downhill_m"] == pytest.approx(
+                r["drift_downhill_m"], abs=1e-9)
+            assert r["drift_longitudinal_m"] + r["drift_lateral_m"] >= r["drift_m"] - 1e-9
+    oracle = res["oracle"]
+    # no longitudinal motion at all; the split (per tick, at the mid heading) leaks ~0.1 % of the lateral part
+    assert oracle["drift_longitudinal_m"] < 0.005 * oracle["drift_lateral_m"]
+    assert abs(oracle["heading_err_end_deg"]) < 1.0
+    assert oracle["drift_lateral_m"] > 0.2  # the lateral creep is out of reach of any compensation
+    without, with_imu = res["results"]["lwpr"][-1], res["results"]["lwpr+imu"][-1]
+    # roll/pitch let the learner cancel the heading-dependent longitudinal creep; what is left is lateral
+    assert with_imu["drift_longitudinal_m"] < 0.1 * without["drift_longitudinal_m"]
+    assert with_imu["drift_m"] == pytest.approx(oracle["drift_m"], rel=0.1)
+    s = res["summary"]
+    # the attainable cut is the oracle's, measured against the learner without IMU in its last iteration
+    assert s["lwpr"]["attainable_reduction_pct"] == pytest.approx(100 * (1 - oracle["drift_m"] / without["drift_m"]))
+    assert s["lwpr"]["residual_longitudinal_m"] == with_imu["drift_longitudinal_m"]

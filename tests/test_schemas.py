@@ -79,6 +79,14 @@ VALID = {
                                      st.text(alphabet="abz09_", max_size=31))},
                  {"message": text, "detail": open_obj}),
 }
+# batch envelopes: robot id -> any map (each item is checked later as its own message kind)
+VALID |= {
+    "predict_batch_request": msg({"requests": st.dictionaries(robot_id, VALID["predict_request"] | open_obj,
+                                                              min_size=1, max_size=4)}),
+    "predict_batch_reply": msg({"replies": st.dictionaries(robot_id, VALID["predict_reply"] | VALID["error_reply"],
+                                                           min_size=1, max_size=4)}),
+    "observe_batch": msg({"observations": st.dictionaries(robot_id, VALID["observe"], min_size=1, max_size=4)}),
+}
 
 TRICKY = st.sampled_from([
     None, True, False, 0, 1, -1, 1.0, 0.5, -0.0, 2.0, 7.5, float("nan"), float("inf"), float("-inf"),

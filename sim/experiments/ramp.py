@@ -4,6 +4,14 @@ Each iteration starts at the same spot (heading across the slope) and commands �
 full turn. Scored by the drift (displacement at the end, and its downhill part), the yaw-rate error
 and the heading error at the end. The compensator sees (v, ω, a_v, a_ω) and, with IMU inputs,
 also (roll, pitch); without them it cannot tell where on the turn the robot is.
+
+The drift is split exactly into the part travelled along the body x axis (longitudinal: the only
+part a tracked robot can act on) and across it (lateral creep, out of reach of the nonholonomic
+tracks). The oracle row is what exact velocity compensation would leave: the same turn with the
+longitudinal creep cancelled and the yaw rate exactly as commanded (a plant without longitudinal
+creep, gravity yaw moment or ICR error), so only the lateral creep remains. It is the bound for a
+compensator that follows the commanded turn; one that turns slower creeps less sideways (the
+lateral creep grows with |ω|) but fails the yaw rate.
 """
 from __future__ import annotations
 
@@ -13,14 +21,38 @@ from pathlib import Path
 import numpy as np
 
 from sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
+from sim.loop import IterationLog
 from sim.metrics import true_interval_velocity, tracked_metrics
 from sim.progress import Progress
 from sim.setups import LEARNER_PARAMS, tracked_run
-from sim.tracked import FLAT, Ramp
+from sim.tracked import FLAT, Ramp, TrackedParams
 from sim.trajectories import turn_in_place
 
 RAMP = Ramp(slope_deg=18.0)
 CASES = (("none", False), ("lwpr", False), ("lwpr", True), ("sogp", False), ("sogp", True))
+# the perfect velocity compensator, as a plant: longitudinal creep and yaw errors gone, lateral creep kept
+ORACLE_RAMP = replace(RAMP, kappa_long=0.0, yaw_gain=0.0)
+ORACLE_PLANT = TrackedParams(icr_factor=1.0)
+
+
+def drift_parts(log: IterationLog) -> dict:
+    """World displacement split into its along-body-x and across-body parts. They sum to it exactly; the
+    split itself uses each tick's mid heading, so ~0.1 % of one part can show up in the other."""
+    v = true_interval_velocity(log)
+    mid = log.pose[:-1, 2] + 0.5 * np.diff(log.pose[:, 2])
+    c, s = np.cos(mid), np.sin(mid)
+    lon = np.array([c @ v[:, 0], s @ v[:, 0]]) * log.dt
+    lat = np.array([-s @ v[:, 1], c @ v[:, 1]]) * log.dt
+    up = np.array([np.cos(RAMP.uphill), np.sin(RAMP.uphill)])
+    return {"drift_longitudinal_m": float(np.linalg.norm(lon)), "drift_lateral_m": float(np.linalg.norm(lat)),
+            "drift_longitudinal_downhill_m": float(-lon @ up), "drift_lateral_downhill_m": float(-lat @ up)}
+
+
+def lateral_share(ramp: Ramp) -> float:
+    """The model's lateral share of the downhill creep rate at full yaw rate, κ(c0 + c1) / (κ(c0 + c1) + κ_l):
+    averaged over a full turn both creeps push downhill at half their peak rate."""
+    lat = ramp.kappa * (ramp.c0 + ramp.c1)
+    return lat / (lat + ramp.kappa_long)
 
 
 def label(ctrl: str, imu: bool) -> str:
@@ -37,12 +69,12 @@ def run(opts: Options) -> dict:
     p = plan(opts)
     tr = turn_in_place()
     learning = [True] * p["learn"] + [False] * p["frozen"]
-    progress = Progress((len(p["cases"]) + (0 if opts.quick else 2)) * len(learning) + 1, "ramp")
+    progress = Progress((len(p["cases"]) + (0 if opts.quick else 2)) * len(learning) + 2, "ramp")
     results, traces = {}, {}
     show_it = len(learning)
 
     def metrics(log):
-        return tracked_metrics(log, RAMP.uphill)
+        return {**tracked_metrics(log, RAMP.uphill), **drift_parts(log)}
 
     for ctrl, imu in p["cases"]:
         name = label(ctrl, imu)
@@ -69,6 +101,10 @@ def run(opts: Options) -> dict:
                             robot_id=f"tracker-iso-{name.replace('+', '-')}")
             sensitivity[name], _ = drive(r, learning, metrics, progress, f"{name} equal creep")
         sensitivity["kappa_long"] = iso.kappa_long
+    # the oracle: no learner, a plant that behaves as if exactly compensated (see the module docstring)
+    r = tracked_run("none", tr, ORACLE_RAMP, False, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
+                    plant_params=ORACLE_PLANT)
+    oracle_rows, _ = drive(r, [True], metrics, progress, "oracle")
     # sanity reference: the same turn on flat ground, uncompensated (the tracks cannot slide sideways)
     r = tracked_run("none", tr, FLAT, False, seed_for(opts.seed, "ramp", 1), backend=opts.backend)
     flat_rows, _ = drive(r, [True], metrics, progress, "flat")
@@ -76,12 +112,13 @@ def run(opts: Options) -> dict:
     return {"experiment": "ramp", "quick": opts.quick, "seed": opts.seed, "backend": opts.backend.name,
             "plan": {**p, "cases": [label(c, i) for c, i in p["cases"]]}, "ramp": RAMP.__dict__, "trajectory": tr.describe(),
             "learner_params": {c: LEARNER_PARAMS["tracked"][c] for c, _ in p["cases"] if c in LEARNER_PARAMS["tracked"]},
-            "results": results, "flat_none": flat_rows[0], "sensitivity": sensitivity, "traces": traces, "show_iteration": show_it,
-            "summary": summarise(results, p)}
+            "results": results, "flat_none": flat_rows[0], "oracle": oracle_rows[0], "sensitivity": sensitivity,
+            "traces": traces, "show_iteration": show_it, "summary": summarise(results, p, oracle_rows[0])}
 
 
-def summarise(results: dict, p: dict) -> dict:
-    out: dict = {"none_drift_m": results["none"][-1]["drift_m"], "none_yaw_rmse": results["none"][-1]["yaw_rate_rmse"]}
+def summarise(results: dict, p: dict, oracle: dict) -> dict:
+    out: dict = {"none_drift_m": results["none"][-1]["drift_m"], "none_yaw_rmse": results["none"][-1]["yaw_rate_rmse"],
+                 "oracle_drift_m": oracle["drift_m"], "model_lateral_share": lateral_share(RAMP)}
     last_learn = p["learn"]
     for ctrl in ("lwpr", "sogp"):
         if ctrl not in results or f"{ctrl}+imu" not in results:
@@ -95,6 +132,10 @@ def summarise(results: dict, p: dict) -> dict:
                               "yaw_rmse_without": a[it - 1]["yaw_rate_rmse"], "yaw_rmse_with": b[it - 1]["yaw_rate_rmse"]}
         last = cmp[f"it{len(a)}"]
         cmp["target_met"] = last["drift_reduction_pct"] >= 30
+        # how much of the drift without IMU any velocity compensation could remove, and where the rest is
+        cmp["attainable_reduction_pct"] = reduction(a[-1]["drift_m"], oracle["drift_m"])
+        cmp["residual_longitudinal_m"] = b[-1]["drift_longitudinal_m"]
+        cmp["residual_lateral_m"] = b[-1]["drift_lateral_m"]
         out[ctrl] = cmp
     return out
 
@@ -108,22 +149,37 @@ def markdown(res: dict) -> str:
     header = ["case"] + [f"it{i}{'*' if i > p['learn'] else ''}" for i in range(1, n_it + 1)]
     rows = [[c] + [f"{r['drift_m']:.3f} / {r['yaw_rate_rmse']:.3f} / {r['heading_err_end_deg']:+.0f}" for r in rs]
             for c, rs in res["results"].items()]
-    f = res["flat_none"]
+    f, o = res["flat_none"], res["oracle"]
     rows.append(["none, flat ground", f"{f['drift_m']:.3f} / {f['yaw_rate_rmse']:.3f} / {f['heading_err_end_deg']:+.0f}"]
                 + [""] * (n_it - 1))
+    rows.append(["oracle (exact compensation)", f"{o['drift_m']:.3f} / {o['yaw_rate_rmse']:.3f} / {o['heading_err_end_deg']:+.0f}"]
+                + [""] * (n_it - 1))
     text += md_table(header, rows) + "\n\n"
+    text += ("Oracle: what exact velocity compensation would leave: the longitudinal creep cancelled and the yaw "
+             "rate exactly as commanded, so only the lateral creep remains (the tracks cannot push sideways).\n\n")
+    rows = [[c, rs[-1]["drift_m"], rs[-1]["drift_longitudinal_m"], rs[-1]["drift_lateral_m"]] for c, rs in res["results"].items()]
+    rows.append(["oracle (exact compensation)", o["drift_m"], o["drift_longitudinal_m"], o["drift_lateral_m"]])
+    text += (f"Where the drift of iteration {n_it} comes from (m): displacement along the body axis (longitudinal, "
+             "what the tracks can cancel) and across it (lateral creep).\n\n")
+    text += md_table(["case", "drift", "longitudinal part", "lateral part"], rows) + "\n\n"
     rows = []
     for ctrl in ("lwpr", "sogp"):
         s = res["summary"].get(ctrl)
         if not s:
             continue
         for k, v in s.items():
-            if k == "target_met":
+            if not k.startswith("it"):
                 continue
-            rows.append([ctrl, k, v["drift_without_m"], v["drift_with_m"], f"{v['drift_reduction_pct']:.0f} %",
+            rows.append([ctrl, k, v["drift_without_m"], v["drift_with_m"], f"{v['drift_reduction_pct']:.1f} %",
                          f"{v['drift_reduction_vs_none_pct']:.0f} %", v["yaw_rmse_without"], v["yaw_rmse_with"]])
     text += md_table(["learner", "iteration", "drift w/o IMU (m)", "drift with IMU (m)", "IMU cuts drift by",
                       "vs none", "yaw RMSE w/o", "yaw RMSE with"], rows) + "\n"
+    for ctrl in ("lwpr", "sogp"):
+        s = res["summary"].get(ctrl)
+        if s:
+            text += (f"\n{ctrl}: exact compensation (oracle, {res['summary']['oracle_drift_m']:.3f} m) would drift "
+                     f"{s['attainable_reduction_pct']:.1f} % less than {ctrl} without IMU; {ctrl} with IMU leaves "
+                     f"{s['residual_longitudinal_m']:.3f} m of longitudinal drift.\n")
     text += f"\nLateral body speed on flat ground (uncompensated): {f['lateral_speed_rms']:.2e} m/s RMS.\n"
     return text
 
@@ -146,6 +202,9 @@ def plots(res: dict, out: Path) -> list[Path]:
     ax = axes[1]
     for c, rows in res["results"].items():
         ax.plot([r["iteration"] for r in rows], [r["drift_m"] for r in rows], "o-", label=c, color=colors.get(c))
+    if "oracle" in res:
+        ax.axhline(res["oracle"]["drift_m"], color="tab:red", ls="--", lw=1, label="oracle (exact compensation)")
+        ax.legend(fontsize=8)
     ax.set_title("drift at the end of the turn (m)", fontsize=9)
     ax.set_xlabel("iteration")
     ax.set_ylim(bottom=0)

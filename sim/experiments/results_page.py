@@ -252,15 +252,7 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
         out.append(f"- *yaw rate stabilised*: {_verdict(yaw)}: yaw-rate RMSE {rs['none_yaw_rmse']:.3f} rad/s "
                    f"uncompensated, {lw['yaw_rmse_without']:.3f} without IMU, {lw['yaw_rmse_with']:.3f} with IMU "
                    "(heading error at the end in the table above).\n")
-        out.append(
-            "Why the drift reduction is what it is: the tracks can only push along the body axis, so the learner can "
-            "cancel the *longitudinal* creep (which depends on the heading relative to the slope, i.e. on pitch) but "
-            "not the *lateral* creep (nonholonomic constraint, as the paper says). The share that can be removed is set "
-            "by the ratio of the two creep constants in the ramp model (κ_l = 0.005 s vs κ·(c0 + c1) = 0.013 s, both "
-            "assumptions from sim_facts.md, not tuned here). Without IMU inputs the learner cannot tell where in the "
-            "turn it is: it learns the mean yaw-rate gain (so the robot does complete its 360°) but nothing "
-            "heading-dependent, and turning the full circle even adds a little drift compared with the "
-            "uncompensated robot, which stops ~80° short.\n")
+        out.append(_ramp_bound_text(rp, k))
         sens = rp.get("sensitivity") or {}
         if sens:
             a, b = sens["lwpr"][-1]["drift_m"], sens["lwpr+imu"][-1]["drift_m"]
@@ -279,3 +271,43 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
                "the normalised inputs and grows with every trajectory; SOGP is capped at 100 basis vectors; RLS "
                "has a fixed 7×7 covariance and 7×3 weights.\n")
     return "\n".join(out)
+
+
+
+def _ramp_bound_text(rp: dict, k: str) -> str:
+    """Why the ramp's drift cut is what it is, from the oracle and the drift decomposition of the run."""
+    rs, rr = rp["summary"], rp["ramp"]
+    lw = rs["lwpr"]
+    no_imu, with_imu = rp["results"]["lwpr"][-1], rp["results"]["lwpr+imu"][-1]
+    lat_rate, lon_rate = rr["kappa"] * (rr["c0"] + rr["c1"]), rr["kappa_long"]
+    attainable = lw["attainable_reduction_pct"]
+    at_bound = with_imu["drift_longitudinal_m"] <= 0.1 * no_imu["drift_longitudinal_m"]
+    text = (
+        "Why the drift reduction is what it is: the tracks can only push along the body axis, so a velocity "
+        "compensator can cancel the *longitudinal* creep (which depends on the heading relative to the slope, i.e. "
+        "on pitch) but not the *lateral* creep (nonholonomic constraint, as the paper says). Splitting each drift "
+        f"into its along-body and across-body parts ({k}): LWPR without IMU drifts {no_imu['drift_m']:.3f} m, of "
+        f"which {no_imu['drift_longitudinal_m']:.3f} m longitudinal and {no_imu['drift_lateral_m']:.3f} m lateral; "
+        f"with IMU {with_imu['drift_m']:.3f} m, of which {with_imu['drift_longitudinal_m']:.3f} m longitudinal and "
+        f"{with_imu['drift_lateral_m']:.3f} m lateral. The oracle (longitudinal creep cancelled exactly, yaw rate "
+        f"exact) still drifts {rs['oracle_drift_m']:.3f} m, so exact compensation would cut the drift without IMU by "
+        f"{attainable:.1f} %. ")
+    if at_bound:
+        text += ("LWPR with roll/pitch is already at that bound: its remaining drift is lateral creep (it lands a "
+                 "little below the oracle because it stops a few degrees short and turns slightly slower near the "
+                 "end, and the lateral creep grows with |ω|). ")
+    else:
+        text += "LWPR with roll/pitch leaves part of the cancellable longitudinal drift in place. "
+    text += (
+        f"The attainable share is set by the ramp model's creep constants: over a full turn both creeps push "
+        f"downhill at half their peak rate, the lateral one with κ·(c0 + c1) = {lat_rate:.3f} s at full yaw rate "
+        f"and the longitudinal one with κ_l = {lon_rate:.3f} s, so about κ_l / (κ_l + κ·(c0 + c1)) = "
+        f"{100 * (1 - rs['model_lateral_share']):.0f} % of the drift can be cancelled. Both constants are assumptions "
+        "from sim_facts.md, kept as proposed there and not tuned here"
+        + ("; the issue's ≥ 30 % target lies above what exact compensation reaches in this model. "
+           if attainable < 30 else ". ")
+        + "Without IMU inputs the learner cannot tell where in the turn it is: it learns the mean yaw-rate gain (so "
+        "the robot does complete its 360°) but nothing heading-dependent, and turning the full circle even adds a "
+        "little drift compared with the uncompensated robot, which stops "
+        f"{abs(rp['results']['none'][-1]['heading_err_end_deg']):.0f}° short.\n")
+    return text
