@@ -462,6 +462,8 @@ def _handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
         out[name] = {k: h.get(k) for k in ("mean", "p50", "p99")}
     learning = stats.get("learning") or {}
     out["learning_dropped_total"] = learning.get("dropped")
+    gcp = stats.get("gc_pause_us") or {}
+    out["gc_pause_us"] = {g: {k: v.get(k) for k in ("count", "p50", "max")} for g, v in gcp.items()}
     return out
 
 

@@ -358,11 +358,6 @@ def encode_observe_batch(items: list[tuple[str, bytes]]) -> bytes:
     return _batch_bytes("observations", items)
 
 
-def encode_item(item: dict[str, Any]) -> bytes:
-    """One batch item's bytes, as the same message sent alone would have (what the recorder keeps)."""
-    return _packer()(item)
-
-
 # --------------------------------------------------------------------------- JSON (admin, fleet)
 def _reject_constant(name: str) -> Any:
     raise MessageError("bad_payload", f"JSON payload contains {name}, which is not JSON")
@@ -398,7 +393,7 @@ __all__ = [
     "error_reply", "error_of", "encode_error", "encode_json", "decode_json",
     "decode_predict_batch_request", "decode_predict_batch_reply", "decode_observe_batch",
     "check_predict_request_item", "check_observe_item", "check_reply_item",
-    "encode_predict_batch_request", "encode_predict_batch_reply", "encode_observe_batch", "encode_item",
+    "encode_predict_batch_request", "encode_predict_batch_reply", "encode_observe_batch",
 ]
 
 

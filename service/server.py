@@ -21,13 +21,13 @@ import zenoh
 
 from schemas import keys
 from schemas.codec import (check_observe_item, check_predict_request_item, decode_observe, decode_observe_batch,
-                           decode_predict_batch_request, decode_predict_request, encode, encode_item, encode_json,
+                           decode_predict_batch_request, decode_predict_request, encode, encode_json,
                            encode_predict_batch_reply, encode_predict_reply, error_of, error_reply)
 from schemas.errors import MessageError
 from service.config import FleetConfig
 from service.hooks import NullRecorder, Recorder, SnapshotHook
 from service.robot import Fleet, RobotSlot, check_observe, state_from
-from service.timing import Tally
+from service.timing import GcPauses, Tally
 from service.worker import LearningWorker
 
 log = logging.getLogger("ffcomp.server")
@@ -69,6 +69,7 @@ class Server:
         self.predict_time = Tally()  # wall time in the handler (includes waiting for the GIL / CPU)
         self.predict_cpu = Tally()  # CPU time of the handler thread: robust on a busy machine
         self.observe_time = Tally()
+        self.gc_pauses = GcPauses()  # installed while serving
         self.errors_unattributed = 0  # malformed traffic with no valid robot id in its key
         self.session: Any = None
         self._entities: list[Any] = []
@@ -82,6 +83,7 @@ class Server:
         if warm_up:
             self.fleet.warm_up()
         self._started_ns = time.time_ns()
+        self.gc_pauses.install()
         self.worker.start()
         self.session = zenoh.open(self.zconf)
         p, s = self.prefix, self.session
@@ -108,6 +110,7 @@ class Server:
         if self._stopped:
             return
         self._stopped = True
+        self.gc_pauses.uninstall()
         if self.session is None:  # start() failed before the session opened
             self.worker.stop(timeout=5.0)
             self.recorder.close()
@@ -200,14 +203,16 @@ class Server:
         return slot, state, delta_v, reply
 
     def _after_predict(self, slot: RobotSlot, req: dict[str, Any], state: Any, delta_v: list[float],
-                       raw: bytes | None, reply: bytes) -> None:
-        """After the reply left: count, remember the command, record both messages."""
+                       raw: bytes | None, reply: bytes | None) -> None:
+        """After the reply left: count, remember the command, record both messages (raw None: they
+        are recorded by the caller, e.g. as one batch)."""
         slot.counters.predicts += 1
-        self.worker.push_command(slot, (req["t"], req["seq"], state, delta_v))
-        if self._recording:
+        # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
+        self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
+        if self._recording and raw is not None:
             now = time.time_ns()
             # the wire bytes as they were: the recorder need not encode them again (issue 5)
-            self.recorder.record("predict_request", slot.robot, raw if raw is not None else encode_item(req), now)
+            self.recorder.record("predict_request", slot.robot, raw, now)
             self.recorder.record("predict_reply", slot.robot, reply, now)
 
     def _on_predict(self, query: Any) -> None:
@@ -241,9 +246,10 @@ class Server:
         c0 = time.thread_time_ns()
         try:
             payload = query.payload
-            items = decode_predict_batch_request(payload.to_bytes() if payload is not None else None)
+            raw = payload.to_bytes() if payload is not None else None
+            items = decode_predict_batch_request(raw)
             answers: list[tuple[str, bytes]] = []
-            done: list[tuple[RobotSlot, dict[str, Any], Any, list[float], bytes]] = []
+            done: list[tuple[RobotSlot, dict[str, Any], Any, list[float], bytes]] = []  # predicted
             for robot, item in items.items():
                 try:
                     req = check_predict_request_item(robot, item)
@@ -257,9 +263,14 @@ class Server:
                 except Exception as exc:
                     log.exception("batch predict for %s failed", robot)
                     answers.append((robot, self._refused(robot, _internal("predict", exc))))
-            query.reply(str(query.key_expr), encode_predict_batch_reply(answers), encoding=ENC_MSGPACK)
-            for slot, req, state, delta_v, reply in done:
-                self._after_predict(slot, req, state, delta_v, None, reply)
+            reply = encode_predict_batch_reply(answers)
+            query.reply(str(query.key_expr), reply, encoding=ENC_MSGPACK)
+            for slot, req, state, delta_v, _ in done:
+                self._after_predict(slot, req, state, delta_v, None, None)
+            if self._recording:  # the batch as it was on the wire, once (its items name the robots)
+                now = time.time_ns()
+                self.recorder.record("predict_batch_request", None, raw, now)
+                self.recorder.record("predict_batch_reply", None, reply, now)
         except MessageError as err:  # the envelope itself is malformed: nothing was predicted
             self._count_error(None, "predict_errors", err)
             self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
@@ -285,6 +296,8 @@ class Server:
 
     # ------------------------------------------------------------------ observe
     def _observe(self, robot: str, obs: dict[str, Any], raw: bytes | None) -> None:
+        """Queue one robot's measurement for learning; record it unless raw is None (a batch item:
+        the caller records the batch)."""
         slot = self.fleet.get(robot)
         if slot is None:
             check_observe(self.config.class_for(robot), robot, obs)
@@ -293,8 +306,8 @@ class Server:
             slot.check_observe(obs)
         slot.counters.observes += 1
         self.worker.push_observe(slot, obs)
-        if self._recording:
-            self.recorder.record("observe", robot, raw if raw is not None else encode_item(obs), time.time_ns())
+        if self._recording and raw is not None:
+            self.recorder.record("observe", robot, raw, time.time_ns())
 
     def _on_observe(self, sample: Any) -> None:
         t0 = time.perf_counter_ns()
@@ -311,7 +324,10 @@ class Server:
     def _on_observe_batch(self, sample: Any) -> None:
         t0 = time.perf_counter_ns()
         try:
-            items = decode_observe_batch(sample.payload.to_bytes())
+            raw = sample.payload.to_bytes()
+            items = decode_observe_batch(raw)
+            if self._recording:  # the batch as it was on the wire, once (a bad item in it is reported below)
+                self.recorder.record("observe_batch", None, raw, time.time_ns())
             for robot, item in items.items():
                 try:
                     self._observe(robot, check_observe_item(robot, item), None)
@@ -401,6 +417,7 @@ class Server:
             "predict_handler_us": self.predict_time.summary_us(),
             "predict_handler_cpu_us": self.predict_cpu.summary_us(),
             "observe_handler_us": self.observe_time.summary_us(),
+            "gc_pause_us": self.gc_pauses.summary_us(),
             "learning": {"queued": w.queued(), "capacity": w.capacity, "dropped": w.dropped,
                          "processed": w.processed, "internal_errors": w.internal_errors, "last_error": w.last_error},
             "errors_unattributed": self.errors_unattributed,

@@ -1,6 +1,8 @@
-"""A cheap latency tally for handler times: count, mean, max, and percentiles of the last N."""
+"""Cheap latency tallies: handler times (count, mean, max, percentiles of the last N) and GC pauses."""
 from __future__ import annotations
 
+import gc
+import time
 from collections import deque
 from typing import Any
 
@@ -29,3 +31,31 @@ class Tally:
             "p50": pct(0.50), "p90": pct(0.90), "p99": pct(0.99),
             "max": round(self.max_ns / 1000, 1),
         }
+
+
+class GcPauses:
+    """Pauses of Python's cyclic garbage collector, per generation (a predict that arrives during a
+    collection waits for it: this is where to look when rare stalls show up). ``install()`` adds
+    a gc callback; ``uninstall()`` removes it."""
+
+    def __init__(self) -> None:
+        self.pauses = [Tally(keep=1024) for _ in range(3)]
+        self._start_ns = 0
+
+    def _callback(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._start_ns = time.perf_counter_ns()
+        else:
+            self.pauses[info["generation"]].add(time.perf_counter_ns() - self._start_ns)
+
+    def install(self) -> "GcPauses":
+        if self._callback not in gc.callbacks:
+            gc.callbacks.append(self._callback)
+        return self
+
+    def uninstall(self) -> None:
+        if self._callback in gc.callbacks:
+            gc.callbacks.remove(self._callback)
+
+    def summary_us(self) -> dict[str, Any]:
+        return {f"gen{g}": t.summary_us() for g, t in enumerate(self.pauses)}

@@ -26,7 +26,6 @@ from typing import Any, Callable
 import numpy as np
 
 from service.hooks import NullRecorder, Recorder
-from service.pairing import Command
 from service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
@@ -183,7 +182,7 @@ class LearningWorker:
                 break
             try:
                 if type(item) is tuple:
-                    slot.history.add(Command(*item))
+                    slot.history.add_values(*item)
                 elif self._learn(slot, item):
                     touched.add(slot)
             except Exception as exc:  # a bug must not kill learning for every robot
@@ -206,7 +205,7 @@ class LearningWorker:
             return False
         v_meas = np.array(obs["v_meas"], dtype=np.float64)
         delta_v = cmd.delta_v
-        if type(delta_v) is list:  # predict pushes the Python floats it answered (see _on_predict)
+        if type(delta_v) is tuple:  # predict pushes the Python floats it answered (see Server._predict)
             delta_v = np.array(delta_v, dtype=np.float64)
         res = slot.working.learn(cmd.state, delta_v, v_meas)
         slot.n += 1

@@ -209,3 +209,46 @@ def test_client_batch_falls_back_when_no_server_answers() -> None:
         assert c.observe_batch({"nb-1": [0.0, 0.0, 0.0]}) in (0, 1)  # a put with no subscriber is not an error
     res = c.predict_batch({"nb-1": [0.3, 0.0, 0.0]})  # closed client
     assert res["nb-1"].reason == "closed"
+
+
+# --------------------------------------------------------------------------- recording
+def test_batches_are_recorded_once_as_sent_and_replay_exactly(server_factory) -> None:
+    from conftest import TEST_FLEET, open_client as open_session
+    from service import replay as replay_mod
+    from service.recording.reader import LogSet
+
+    srv = server_factory("--fleet", str(TEST_FLEET))
+    raw = Raw(open_session(srv.port))
+    robots = ("batr-1", "batr-2")
+    try:
+        gain = np.array([0.8, 0.9, 0.7])
+        for k in range(60):
+            t = 10.0 + 0.01 * k
+            v, a = _trajectory(k)
+            ok, replies = batch_query(raw, {rid: codec.encode_predict_request(t, k, v, a) for rid in robots})
+            assert ok and all("code" not in r for r in replies.values())
+            if k >= 10:
+                v_meas = (gain * np.array(_trajectory(k - 10)[0])).tolist()
+                raw.s.put(BATCH_OBSERVE, codec.encode_observe_batch(
+                    [(rid, codec.encode_observe(t, v_meas)) for rid in robots]))
+        for rid in robots:
+            raw.wait_info(rid, lambda i: i["samples"] == 50)
+    finally:
+        raw.s.close()
+    assert srv.stop() == 0, srv.log()[-3000:]
+
+    logs = srv.data_dir / "logs"
+    topics: dict[str, int] = {}
+    for rec in LogSet.of([logs]).records():
+        topics[rec.topic] = topics.get(rec.topic, 0) + 1
+        if rec.kind == "predict_batch_request":
+            assert set(validate("predict_batch_request", rec.message)["requests"]) == set(robots)
+    assert topics["/batch/predict_batch_request"] == 60 and topics["/batch/predict_batch_reply"] == 60
+    assert topics["/batch/observe_batch"] == 50
+    for rid in robots:  # learning is still per robot; the wire messages are not duplicated per robot
+        assert topics[f"/robot/{rid}/sample"] == 50
+        assert f"/robot/{rid}/predict_request" not in topics and f"/robot/{rid}/observe" not in topics
+    res = replay_mod.replay([logs])
+    for rid in robots:
+        rb = res.robots[rid]
+        assert rb.exact and rb.missing == 0 and rb.applied == 50, rid

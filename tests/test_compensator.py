@@ -392,6 +392,21 @@ def test_history_matches_the_nearest_command_within_tolerance() -> None:
     assert h.by_seq(3).t == 1.03
 
 
+def test_history_holds_nothing_the_cyclic_gc_tracks() -> None:
+    """The server keeps thousands of commands per robot: none of them may lengthen a full GC."""
+    import gc
+
+    h = CommandHistory(capacity=100)
+    for seq in range(150):
+        h.add_values(1.0 + 0.01 * seq, seq, np.full(6, 0.1 * seq), (0.1, -0.2, 0.3 * seq))
+    gc.collect()  # untracks the tuples of floats, as any collection does
+    cols = (h._times, h._seqs, h._states, h._dvs)
+    assert len(h) == 100 and not any(gc.is_tracked(x) for col in cols for x in col)
+    cmd = h.by_seq(120)
+    assert cmd is not None and cmd.t == 1.0 + 0.01 * 120 and cmd.delta_v == (0.1, -0.2, 0.3 * 120)
+    assert np.array_equal(cmd.state, np.full(6, 12.0)) and h.match(cmd.t, 0.0, 1e-9).seq == 120
+
+
 def test_history_keeps_time_order_for_late_commands() -> None:
     h = CommandHistory(capacity=10)
     for seq, t in [(0, 1.0), (1, 1.02), (2, 1.01), (3, 1.03)]:

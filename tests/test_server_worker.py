@@ -101,7 +101,7 @@ def test_full_queue_drops_the_oldest_and_counts_it() -> None:
     assert slot.counters.as_dict()["dropped"] == 4
     w.start()
     w.stop()
-    assert [c.seq for c in slot.history._cmds] == [4, 5, 6, 7]  # the newest survived
+    assert list(slot.history._seqs) == [4, 5, 6, 7]  # the newest survived
     assert slot.counters.paired == 1
 
 

@@ -41,6 +41,7 @@ unseen regions keep predicting from existing RFs or 0).  ``summary()`` counts bo
 """
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -275,6 +276,17 @@ class LWPR(Learner):
         self._ist = np.zeros((self.n_out, K.IST_SIZE), dtype=np.int64)
         self._n_samples = 0
         self._ws[:] = 0.0
+
+    _ARRAYS = ("_norm_in", "_norm_out", "_fp", "_ws", "_data", "_ist")  # everything an update writes
+
+    def copy(self) -> "LWPR":
+        """An independent copy: the arrays are copied, the rest (hyper-parameters, ints, strings,
+        never mutated after construction) is shared. The server publishes one per robot every
+        50 ms; deepcopy cost ~0.1-0.4 ms of interpreter time per copy, this a few µs plus memcpy."""
+        out = copy.copy(self)
+        for name in self._ARRAYS:
+            setattr(out, name, getattr(self, name).copy())
+        return out
 
     def _grow(self) -> None:
         """Double the RF capacity (up to max_rfs); RF records are copied unchanged."""

@@ -2,6 +2,8 @@
 
     /robot/<id>/<kind>    kind ∈ predict_request, predict_reply, observe, sample, summary, event
     /server/events        server events (robot None): start, config, error, drop, snapshot, stop
+    /batch/<kind>         batch messages as they were on the wire (robot None; their items name the
+                          robots): kind ∈ predict_batch_request, predict_batch_reply, observe_batch
 
 Log files are ``<prefix>-<UTC start, ms>-<session>-<index>.mcap``: sorting the names sorts the files
 by the time they were opened, across restarts of the server, which is the order replay needs.
@@ -13,17 +15,23 @@ import time
 from pathlib import Path
 from typing import Iterable
 
-KINDS: tuple[str, ...] = ("predict_request", "predict_reply", "observe", "sample", "summary", "event")
+BATCH_KINDS: tuple[str, ...] = ("predict_batch_request", "predict_batch_reply", "observe_batch")
+KINDS: tuple[str, ...] = ("predict_request", "predict_reply", "observe", "sample", "summary", "event", *BATCH_KINDS)
 SERVER_EVENTS_TOPIC = "/server/events"
+BATCH_TOPIC_HEAD = "/batch/"
 LOG_SUFFIX = ".mcap"
 
 _ROBOT_TOPIC = re.compile(r"/robot/(?P<robot>[A-Za-z0-9_-]{1,64})/(?P<kind>[a-z_]+)")
 
 
 def topic_for(kind: str, robot: str | None) -> str:
-    """The MCAP topic of one (robot, kind); robot None is only allowed for events."""
+    """The MCAP topic of one (robot, kind); robot None for server events and batch kinds only."""
     if kind not in KINDS:
         raise ValueError(f"unknown record kind {kind!r}; known: {', '.join(KINDS)}")
+    if kind in BATCH_KINDS:
+        if robot is not None:
+            raise ValueError(f"kind {kind!r} is fleet-wide: robot must be None, got {robot!r}")
+        return BATCH_TOPIC_HEAD + kind
     if robot is None:
         if kind != "event":
             raise ValueError(f"kind {kind!r} needs a robot id (only events may have robot None)")
@@ -35,6 +43,8 @@ def parse_topic(topic: str) -> tuple[str, str | None] | None:
     """(kind, robot) of a topic written by the recorder, or None for a foreign topic."""
     if topic == SERVER_EVENTS_TOPIC:
         return "event", None
+    if topic.startswith(BATCH_TOPIC_HEAD) and topic[len(BATCH_TOPIC_HEAD):] in BATCH_KINDS:
+        return topic[len(BATCH_TOPIC_HEAD):], None
     m = _ROBOT_TOPIC.fullmatch(topic)
     if m is None or m["kind"] not in KINDS:
         return None

@@ -26,7 +26,7 @@ from mcap.writer import CompressionType
 
 from service.recording import codec_bridge
 from service.recording.fastwriter import FastWriter
-from service.recording.layout import KINDS, log_file_name, topic_for
+from service.recording.layout import BATCH_KINDS, KINDS, log_file_name, topic_for
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -79,6 +79,8 @@ class McapRecorder:
         self.session = uuid.uuid4().hex[:8]
         self._on_event = on_event
         self._kinds = frozenset(KINDS)
+        self._robot_kinds = frozenset(KINDS) - frozenset(BATCH_KINDS) - {"event"}  # need a robot id
+        self._fleet_kinds = frozenset(BATCH_KINDS)  # need robot None
 
         # Producer side: deque.append/popleft are atomic under the GIL; the length check before the
         # append can overshoot queue_size by at most the number of producer threads.
@@ -123,8 +125,10 @@ class McapRecorder:
 
         ``message`` may also be the msgpack bytes of the message as they went over the wire
         (the server passes the request and reply payloads it already has: no second encoding)."""
-        if kind not in self._kinds or (robot is None and kind != "event"):
-            raise ValueError(f"bad record kind {kind!r} for robot {robot!r}; kinds: {', '.join(KINDS)} (robot None: event only)")
+        if kind not in self._kinds or (robot is None and kind in self._robot_kinds) or (
+                robot is not None and kind in self._fleet_kinds):
+            raise ValueError(f"bad record kind {kind!r} for robot {robot!r}; kinds: {', '.join(KINDS)} "
+                             f"(robot None: events and {', '.join(BATCH_KINDS)} only)")
         q = self._queue
         if len(q) >= self.queue_size or self._closed:
             self._dropped_queue_full += 1
