@@ -43,7 +43,7 @@ class PublishedModel:
     """wall time (time.time_ns) when the copy was taken"""
     version: int
     learner_summary: dict[str, Any]
-    """Learner.summary() from when model_size was last refreshed (at most SIZE_REFRESH old)"""
+    """Learner.summary() as of at most SUMMARY_REFRESH ago (model_size itself is exact)"""
 
 
 def private_copy(comp: Compensator) -> Compensator:
@@ -59,7 +59,7 @@ def private_copy(comp: Compensator) -> Compensator:
     return out
 
 
-SIZE_REFRESH = 0.5  # s
+SUMMARY_REFRESH = 5.0  # s: how old the learner part of a summary record may be
 
 
 class Counters:
@@ -119,11 +119,13 @@ class RobotSlot:
     def _snapshot(self) -> PublishedModel:
         comp = private_copy(self.working)
         now = time.monotonic()
-        # Learner.summary() can cost ~0.2 ms (LWPR): refresh the model size at most every
-        # SIZE_REFRESH s, and always while the model is small (when it changes fastest).
-        if now - self._size_time >= SIZE_REFRESH or self._model_size < 8 or comp.learner_samples < 2:
+        self._model_size = comp.learner.model_size  # cheap, exact at every publication
+        # Learner.summary() can cost ~0.2-0.5 ms (LWPR walks every RF): the copy kept for the
+        # summary records is refreshed at most every SUMMARY_REFRESH s, and always while the model
+        # is small (when it changes fastest): every 0.5 s at 11 robots, it cost several ms of
+        # interpreter time per second, taken in bursts that predict had to wait behind.
+        if now - self._size_time >= SUMMARY_REFRESH or self._model_size < 8 or comp.learner_samples < 2:
             self._learner_summary = comp.learner.summary()  # kept (never mutated) for summary_message
-            self._model_size = int(self._learner_summary.get("model_size", 0))
             self._size_time = now
         self._version += 1
         return PublishedModel(comp=comp, n=self.n, updates=comp.learner_samples, model_size=self._model_size,
@@ -142,7 +144,7 @@ class RobotSlot:
     def summary_message(self) -> dict[str, Any]:
         """The periodic "summary" record, from the published model.
 
-        The learner part is the one taken with the model size (at most SIZE_REFRESH old): a fresh
+        The learner part is the one kept at publication (at most SUMMARY_REFRESH old): a fresh
         Learner.summary() costs ~0.5 ms for LWPR, which made these records a third of what
         recording cost the server. The rest is what Compensator.summary() reports, read directly."""
         pub = self.published

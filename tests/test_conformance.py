@@ -207,8 +207,11 @@ def test_memory_bounded(name: str) -> None:
     for i in range(1500):
         x = rng.uniform(-20.0, 20.0, size=N_IN)
         lrn.update(x, np.array([math.sin(x[0]), math.cos(x[1])]))
-        sizes.append(lrn.summary()["model_size"] if i % 50 == 0 else sizes[-1])
+        if i % 50 == 0:
+            sizes.append(lrn.summary()["model_size"])
+            assert lrn.model_size == sizes[-1]  # the cheap property agrees with the summary
     size = lrn.summary()["model_size"]
+    assert lrn.model_size == size
     assert size <= bound, f"{name}: model_size {size} exceeds its bound {bound}"
     assert max(sizes) <= bound
     assert size == bound, f"{name}: the stream never reached the cap ({size} < {bound}): test too weak"

@@ -71,6 +71,11 @@ class Learner(abc.ABC):
     def summary(self) -> dict[str, Any]:
         """Diagnostics: at least learner, n_samples, model_size."""
 
+    @property
+    def model_size(self) -> int:
+        """summary()["model_size"]; learners whose summary is costly answer it directly."""
+        return int(self.summary()["model_size"])
+
     def get_state(self) -> dict[str, Any]:
         return {
             "learner": self.name,

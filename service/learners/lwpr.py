@@ -393,6 +393,10 @@ class LWPR(Learner):
             out[name] = np.swapaxes(v, 1, 2) if len(shape) == 2 else v
         return out
 
+    @property
+    def model_size(self) -> int:
+        return int(self._ist[:, K.IST_NUM].sum())  # summary() walks every RF: ~0.2-0.5 ms
+
     def summary(self) -> dict[str, Any]:
         N = self.n_in
         counts = [int(v) for v in self._ist[:, K.IST_NUM]]
