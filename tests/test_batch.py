@@ -7,6 +7,7 @@ back per robot.
 """
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -212,9 +213,11 @@ def test_client_batch_falls_back_when_no_server_answers() -> None:
 
 
 # --------------------------------------------------------------------------- recording
-def test_batches_are_recorded_once_as_sent_and_replay_exactly(server_factory) -> None:
+def test_batches_are_recorded_once_as_sent_and_replay_exactly(server_factory, tmp_path) -> None:
+    from mcap.reader import make_reader
+
     from conftest import TEST_FLEET, open_client as open_session
-    from service import replay as replay_mod
+    from service import logtools, replay as replay_mod
     from service.recording.reader import LogSet
 
     srv = server_factory("--fleet", str(TEST_FLEET))
@@ -252,3 +255,13 @@ def test_batches_are_recorded_once_as_sent_and_replay_exactly(server_factory) ->
     for rid in robots:
         rb = res.robots[rid]
         assert rb.exact and rb.missing == 0 and rb.applied == 50, rid
+    # the JSON export for Foxglove carries the batch channels too, valid against their schemas
+    exported = 0
+    for i, path in enumerate(sorted(logs.glob("*.mcap"))):
+        out = tmp_path / f"export-{i}.mcap"
+        assert logtools.export(path, out)["skipped"] == 0
+        with open(out, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(topics=["/batch/observe_batch"]):
+                validate("observe_batch", json.loads(message.data))
+                exported += 1
+    assert exported == 50

@@ -32,6 +32,7 @@ MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 LIBRARY = "ffcomp-recorder"
 WRITE_BATCH = 256  # records per FastWriter.add_messages_fast call
+WRITE_SLICE = 64  # queued records that wake the writer before the next flush (see _run)
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -137,6 +138,8 @@ class McapRecorder:
                 self._emit({"event": "drop", "reason": "queue_full", "queue_size": self.queue_size})
             return
         q.append((kind, robot, message, log_time_ns))
+        if len(q) % WRITE_SLICE == 0:
+            self._wake.set()
 
     def stats(self) -> dict[str, Any]:
         size = self._current_size()
@@ -212,10 +215,12 @@ class McapRecorder:
                 break
             if not self._queue:
                 self._idle.set()
-            # Sleep until the next flush: what arrives meanwhile waits in the queue rather than in the
-            # chunk buffer (either way in memory until the flush: the same crash exposure of at most
-            # one flush interval), and is written in one batch per interval (waking every 20 ms
-            # for small batches cost ~10 % more writer CPU per record at the SSL load).
+            # Sleep until the next flush, or until record() says WRITE_SLICE records are waiting.
+            # Writing a whole interval at once held the GIL for ~1 ms bursts that predicts queued
+            # behind (11 x 100 Hz, batched: p99 1.9-2.1 ms against 1.2-1.4 ms unrecorded); slices
+            # of a few hundred µs do not, and waking per slice (not every few ms) costs no CPU to
+            # speak of. Either way what is not flushed is in memory: the crash exposure stays one
+            # flush interval.
             self._wake.wait(max(0.0, next_flush - time.monotonic()))
             self._wake.clear()
         self._finish_file()
