@@ -173,6 +173,42 @@ def _copy_array(v: Any) -> np.ndarray:
         return np.zeros(0)
 
 
+@dataclass(frozen=True, slots=True)
+class _Miss:
+    """No usable reply: the fallback reason (or the ReplyError to judge) and the round trip."""
+
+    reason: str
+    detail: str
+    rtt: float | None = None
+    err: Any = None
+
+
+def _read_reply(handler: Any, sent: float, timeout: float, client: "CompensationClient",
+                key_name: str) -> tuple[bytes, float] | _Miss:
+    """Wait for a query's reply (GIL released): (payload, rtt) if a good one came in time."""
+    try:
+        reply = handler.recv()
+    except zenoh.ZError:  # channel closed without any reply
+        if client.closed:
+            return _Miss(Fallback.CLOSED, "client is closed")
+        return _Miss(Fallback.NO_SERVER, f"no server answers {key_name}")
+    rtt = time.perf_counter() - sent
+    if reply.ok is None:
+        return _Miss(Fallback.SERVER_ERROR, "", rtt, reply.err)
+    if rtt > timeout:
+        return _Miss(Fallback.TIMEOUT, f"reply after {rtt * 1e3:.2f} ms > timeout {timeout * 1e3:.2f} ms", rtt)
+    return reply.ok.payload.to_bytes(), rtt
+
+
+def _observe_payload(v_meas: Any, t: Any, seq: Any) -> bytes:
+    """An Observe's bytes from caller input; ValueError/TypeError when it is not valid."""
+    t = float(t)
+    vm = _floats(v_meas, "v_meas")
+    if not math.isfinite(t) or (seq is not None and (int(seq) != seq or seq < 0)):
+        raise ValueError("t must be finite and seq an integer >= 0")
+    return codec.encode_observe(t, vm, None if seq is None else int(seq))
+
+
 class PendingPredict:
     """A predict that was sent and whose reply has not been read yet (see :meth:`RobotClient.predict_begin`).
 
@@ -309,24 +345,20 @@ class RobotClient:
     def _finish(self, pending: PendingPredict) -> PredictResult:
         """Read the reply of ``pending`` (blocking with the GIL released) and judge it."""
         seq, t, v = pending.seq, pending.t, pending._v_des
+        got = _read_reply(pending._handler, pending.sent, self._timeout, self._client, "this robot's predict key")
+        if isinstance(got, _Miss):
+            return self._missed(seq, t, v, got)
+        payload, rtt = got
         try:
-            reply = pending._handler.recv()
-        except zenoh.ZError:  # channel closed without any reply
-            if self._closed:
-                return self._fallback(seq, t, v, Fallback.CLOSED, "client is closed")
-            return self._fallback(seq, t, v, Fallback.NO_SERVER, "no server answers this robot's predict key")
-        rtt = time.perf_counter() - pending.sent
-        sample = reply.ok
-        if sample is None:
-            return self._error_fallback(seq, t, v, reply.err, rtt)
-        if rtt > self._timeout:
-            return self._fallback(seq, t, v, Fallback.TIMEOUT,
-                                  f"reply after {rtt * 1e3:.2f} ms > timeout {self._timeout * 1e3:.2f} ms", rtt=rtt)
-        try:
-            msg = codec.decode_predict_reply(sample.payload.to_bytes())
+            msg = codec.decode_predict_reply(payload)
         except MessageError as err:
             return self._fallback(seq, t, v, Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt=rtt)
         return self._accept(seq, t, v, msg, rtt)
+
+    def _missed(self, seq: int, t: float, v: list[float], miss: "_Miss") -> PredictResult:
+        if miss.err is not None:
+            return self._error_fallback(seq, t, v, miss.err, miss.rtt)
+        return self._fallback(seq, t, v, miss.reason, miss.detail, rtt=miss.rtt)
 
     def _accept(self, seq: int, t: float, v: list[float], msg: Mapping[str, Any], rtt: float) -> PredictResult:
         """A valid PredictReply that came in time: use it if it answers this request."""
@@ -390,13 +422,7 @@ class RobotClient:
             if self._closed:
                 st.observe_failures += 1
                 return False
-            if t is None:
-                t = self._clock()
-            t = float(t)
-            vm = _floats(v_meas, "v_meas")
-            if not math.isfinite(t) or (seq is not None and (int(seq) != seq or seq < 0)):
-                raise ValueError("t must be finite and seq an integer >= 0")
-            self._publisher.put(codec.encode_observe(t, vm, None if seq is None else int(seq)))
+            self._publisher.put(_observe_payload(v_meas, self._clock() if t is None else t, seq))
             return True
         except Exception:
             st.observe_failures += 1
@@ -555,29 +581,21 @@ class CompensationClient:
 
     def _send_batch(self, items: list[tuple["RobotClient", int, float, list[float]]],
                     payloads: list[tuple[str, bytes]]) -> dict[str, PredictResult]:
-        def every(reason: str, detail: str, rtt: float | None = None) -> dict[str, PredictResult]:
-            return {b.robot_id: b._fallback(seq, t, v, reason, detail, rtt=rtt) for b, seq, t, v in items}
+        def every(miss: _Miss) -> dict[str, PredictResult]:
+            return {b.robot_id: b._missed(seq, t, v, miss) for b, seq, t, v in items}
 
         try:
             querier = self._batch_entities()[0]
             sent = time.perf_counter()
             handler = querier.get(payload=codec.encode_predict_batch_request(payloads), encoding=_ENC_MSGPACK)
+            got = _read_reply(handler, sent, self.timeout, self, "the batch predict key")
+            if isinstance(got, _Miss):
+                return every(got)
+            payload, rtt = got
             try:
-                reply = handler.recv()
-            except zenoh.ZError:
-                if self._closed:
-                    return every(Fallback.CLOSED, "client is closed")
-                return every(Fallback.NO_SERVER, "no server answers the batch predict key")
-            rtt = time.perf_counter() - sent
-            if reply.ok is None:
-                return {b.robot_id: b._error_fallback(seq, t, v, reply.err, rtt) for b, seq, t, v in items}
-            if rtt > self.timeout:
-                return every(Fallback.TIMEOUT, f"reply after {rtt * 1e3:.2f} ms > timeout {self.timeout * 1e3:.2f} ms",
-                             rtt)
-            try:
-                answers = codec.decode_predict_batch_reply(reply.ok.payload.to_bytes())
+                answers = codec.decode_predict_batch_reply(payload)
             except MessageError as err:
-                return every(Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt)
+                return every(_Miss(Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt))
             out: dict[str, PredictResult] = {}
             for bot, seq, t, v in items:
                 item = answers.get(bot.robot_id)
@@ -592,7 +610,7 @@ class CompensationClient:
                 out[bot.robot_id] = bot._accept(seq, t, v, msg, rtt) if ok else bot._refuse(seq, t, v, msg, rtt)
             return out
         except Exception as exc:  # the control loop must never see an exception
-            return every(Fallback.INTERNAL, f"{type(exc).__name__}: {exc}")
+            return every(_Miss(Fallback.INTERNAL, f"{type(exc).__name__}: {exc}"))
 
     def observe_batch(self, v_meas: Mapping[str, Sequence[float]], t: float | Mapping[str, float] | None = None,
                       seq: Mapping[str, int] | None = None) -> int:
@@ -608,11 +626,8 @@ class CompensationClient:
             bot = self.robot(rid)
             bot.stats.observes += 1
             try:
-                tt = float(t[rid] if isinstance(t, Mapping) else t)
-                s = None if seq is None else seq.get(rid)
-                if not math.isfinite(tt) or (s is not None and (int(s) != s or s < 0)):
-                    raise ValueError("t must be finite and seq an integer >= 0")
-                items.append((rid, codec.encode_observe(tt, _floats(vm, "v_meas"), None if s is None else int(s))))
+                stamp = t[rid] if isinstance(t, Mapping) else t
+                items.append((rid, _observe_payload(vm, stamp, None if seq is None else seq.get(rid))))
                 bots.append(bot)
             except Exception:
                 bot.stats.observe_failures += 1

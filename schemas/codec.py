@@ -119,6 +119,14 @@ def _seq_of(msg: Any) -> int | None:
     return None
 
 
+def _int_seq(msg: dict[str, Any]) -> Any:
+    """A checked message with its seq as an int: 7.0 is a JSON-Schema integer; hand out a real int."""
+    s = msg.get("seq")
+    if s is not None and type(s) is not int:
+        msg["seq"] = int(s)
+    return msg
+
+
 def decode(kind: str, data: Any) -> dict[str, Any]:
     """msgpack bytes -> validated message of ``kind`` (a dict). Raises MessageError."""
     msg = unpack(data)
@@ -139,17 +147,13 @@ def decode_predict_request(data: Any) -> PredictRequest:
     except MessageError as err:
         err.seq = _seq_of(msg)
         raise
-    if type(msg["seq"]) is not int:  # 7.0 is a JSON-Schema integer; hand out a real int
-        msg["seq"] = int(msg["seq"])
-    return msg  # type: ignore[return-value]
+    return _int_seq(msg)
 
 
 def decode_predict_reply(data: Any) -> PredictReply:
     msg = unpack(data)
     _check_predict_reply(msg)
-    if type(msg["seq"]) is not int:
-        msg["seq"] = int(msg["seq"])
-    return msg  # type: ignore[return-value]
+    return _int_seq(msg)
 
 
 def decode_observe(data: Any) -> Observe:
@@ -159,10 +163,7 @@ def decode_observe(data: Any) -> Observe:
     except MessageError as err:
         err.seq = _seq_of(msg)
         raise
-    s = msg.get("seq")
-    if s is not None and type(s) is not int:
-        msg["seq"] = int(s)
-    return msg  # type: ignore[return-value]
+    return _int_seq(msg)
 
 
 def decode_error_reply(data: Any) -> ErrorReply:
@@ -289,9 +290,7 @@ def check_predict_request_item(robot: str, item: Any) -> PredictRequest:
         _check_predict_request(item)
     except MessageError as err:
         raise _item_error(err, robot, item) from None
-    if type(item["seq"]) is not int:
-        item["seq"] = int(item["seq"])
-    return item  # type: ignore[return-value]
+    return _int_seq(item)
 
 
 def check_observe_item(robot: str, item: Any) -> Observe:
@@ -299,10 +298,7 @@ def check_observe_item(robot: str, item: Any) -> Observe:
         _check_observe(item)
     except MessageError as err:
         raise _item_error(err, robot, item) from None
-    s = item.get("seq")
-    if s is not None and type(s) is not int:
-        item["seq"] = int(s)
-    return item  # type: ignore[return-value]
+    return _int_seq(item)
 
 
 def check_reply_item(robot: str, item: Any) -> tuple[bool, dict[str, Any]]:
@@ -312,9 +308,7 @@ def check_reply_item(robot: str, item: Any) -> tuple[bool, dict[str, Any]]:
         validate(kind, item)
     except MessageError as err:
         raise _item_error(err, robot, item) from None
-    if type(item.get("seq")) is float:
-        item["seq"] = int(item["seq"])
-    return kind == "predict_reply", item
+    return kind == "predict_reply", _int_seq(item)
 
 
 def _packer() -> Any:

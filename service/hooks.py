@@ -11,15 +11,12 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 if TYPE_CHECKING:
     from service.robot import RobotSlot
 
-RECORD_KINDS: tuple[str, ...] = ("predict_request", "predict_reply", "observe", "sample", "summary", "event",
-                                 "predict_batch_request", "predict_batch_reply", "observe_batch")
-"""what record() takes; the batch kinds are fleet-wide (robot None), like server events"""
-
 
 @runtime_checkable
 class Recorder(Protocol):
     def record(self, kind: str, robot: str | None, message: dict[str, Any] | bytes, log_time_ns: int) -> None:
         """Never blocks (enqueue; drop + count when the queue is full). Owns ``message`` afterwards.
+        The kinds, and which take robot None, are service.recording.layout's KINDS/RECORD_SHAPES.
         ``message`` may be the msgpack bytes of the wire payload (predict request/reply, observe,
         and the batch messages, which are recorded once, as they were, with robot None)."""
 

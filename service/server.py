@@ -202,18 +202,17 @@ class Server:
                                      pub.frozen)
         return slot, state, delta_v, reply
 
-    def _after_predict(self, slot: RobotSlot, req: dict[str, Any], state: Any, delta_v: list[float],
-                       raw: bytes | None, reply: bytes | None) -> None:
-        """After the reply left: count, remember the command, record both messages (raw None: they
-        are recorded by the caller, e.g. as one batch)."""
+    def _remember(self, slot: RobotSlot, req: dict[str, Any], state: Any, delta_v: list[float]) -> None:
+        """After the reply left: count the predict, queue the command for pairing."""
         slot.counters.predicts += 1
         # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
         self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
-        if self._recording and raw is not None:
-            now = time.time_ns()
-            # the wire bytes as they were: the recorder need not encode them again (issue 5)
-            self.recorder.record("predict_request", slot.robot, raw, now)
-            self.recorder.record("predict_reply", slot.robot, reply, now)
+
+    def _record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes) -> None:
+        # the wire bytes as they were: the recorder need not encode them again (issue 5)
+        now = time.time_ns()
+        self.recorder.record(kinds[0], robot, request, now)
+        self.recorder.record(kinds[1], robot, reply, now)
 
     def _on_predict(self, query: Any) -> None:
         t0 = time.perf_counter_ns()
@@ -227,15 +226,14 @@ class Server:
             req = decode_predict_request(raw)
             slot, state, delta_v, reply = self._predict(robot, req)
             query.reply(key, reply, encoding=ENC_MSGPACK)
-            self._after_predict(slot, req, state, delta_v, raw, reply)
+            self._remember(slot, req, state, delta_v)
+            if self._recording:
+                self._record_pair(("predict_request", "predict_reply"), robot, raw, reply)
         except MessageError as err:
-            self._count_error(robot, "predict_errors", err)
-            self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
+            self._reply_err(query, self._refused(robot, err), ENC_MSGPACK)
         except Exception as exc:
             log.exception("predict failed")
-            err = _internal("predict", exc)
-            self._count_error(robot, "predict_errors", err)
-            self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
+            self._reply_err(query, self._refused(robot, _internal("predict", exc)), ENC_MSGPACK)
         finally:
             self.predict_cpu.add(time.thread_time_ns() - c0)
             self.predict_time.add(time.perf_counter_ns() - t0)
@@ -249,13 +247,13 @@ class Server:
             raw = payload.to_bytes() if payload is not None else None
             items = decode_predict_batch_request(raw)
             answers: list[tuple[str, bytes]] = []
-            done: list[tuple[RobotSlot, dict[str, Any], Any, list[float], bytes]] = []  # predicted
+            done: list[tuple[RobotSlot, dict[str, Any], Any, list[float]]] = []  # predicted, to remember
             for robot, item in items.items():
                 try:
                     req = check_predict_request_item(robot, item)
                     slot, state, delta_v, reply = self._predict(robot, req)
                     answers.append((robot, reply))
-                    done.append((slot, req, state, delta_v, reply))
+                    done.append((slot, req, state, delta_v))
                 # Nothing may keep the exception past its except block: its traceback holds this frame
                 # and with it the query, and Zenoh delivers the reply only when the query is dropped.
                 except MessageError as exc:
@@ -265,25 +263,21 @@ class Server:
                     answers.append((robot, self._refused(robot, _internal("predict", exc))))
             reply = encode_predict_batch_reply(answers)
             query.reply(str(query.key_expr), reply, encoding=ENC_MSGPACK)
-            for slot, req, state, delta_v, _ in done:
-                self._after_predict(slot, req, state, delta_v, None, None)
+            for slot, req, state, delta_v in done:
+                self._remember(slot, req, state, delta_v)
             if self._recording:  # the batch as it was on the wire, once (its items name the robots)
-                now = time.time_ns()
-                self.recorder.record("predict_batch_request", None, raw, now)
-                self.recorder.record("predict_batch_reply", None, reply, now)
+                self._record_pair(("predict_batch_request", "predict_batch_reply"), None, raw, reply)
         except MessageError as err:  # the envelope itself is malformed: nothing was predicted
-            self._count_error(None, "predict_errors", err)
-            self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
+            self._reply_err(query, self._refused(None, err), ENC_MSGPACK)
         except Exception as exc:
             log.exception("batch predict failed")
-            err = _internal("batch predict", exc)
-            self._count_error(None, "predict_errors", err)
-            self._reply_err(query, encode(error_of(err)), ENC_MSGPACK)
+            self._reply_err(query, self._refused(None, _internal("batch predict", exc)), ENC_MSGPACK)
         finally:
             self.predict_cpu.add(time.thread_time_ns() - c0)
             self.predict_time.add(time.perf_counter_ns() - t0)
 
-    def _refused(self, robot: str, err: MessageError) -> bytes:
+    def _refused(self, robot: str | None, err: MessageError) -> bytes:
+        """Count a refused predict; the ErrorReply bytes to answer it with."""
         self._count_error(robot, "predict_errors", err)
         return encode(error_of(err))
 

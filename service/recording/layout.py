@@ -17,6 +17,10 @@ from typing import Iterable
 
 BATCH_KINDS: tuple[str, ...] = ("predict_batch_request", "predict_batch_reply", "observe_batch")
 KINDS: tuple[str, ...] = ("predict_request", "predict_reply", "observe", "sample", "summary", "event", *BATCH_KINDS)
+RECORD_SHAPES: frozenset[tuple[str, bool]] = frozenset(
+    {(k, False) for k in KINDS if k not in BATCH_KINDS} | {(k, True) for k in ("event", *BATCH_KINDS)})
+"""(kind, robot is None) of every record the recorder takes: per-robot kinds name a robot, batches
+name none (their items do), events either (a robot's or the server's)"""
 SERVER_EVENTS_TOPIC = "/server/events"
 BATCH_TOPIC_HEAD = "/batch/"
 LOG_SUFFIX = ".mcap"
@@ -26,17 +30,22 @@ _ROBOT_TOPIC = re.compile(r"/robot/(?P<robot>[A-Za-z0-9_-]{1,64})/(?P<kind>[a-z_
 
 def topic_for(kind: str, robot: str | None) -> str:
     """The MCAP topic of one (robot, kind); robot None for server events and batch kinds only."""
-    if kind not in KINDS:
-        raise ValueError(f"unknown record kind {kind!r}; known: {', '.join(KINDS)}")
+    if (kind, robot is None) not in RECORD_SHAPES:
+        raise ValueError(bad_record(kind, robot))
     if kind in BATCH_KINDS:
-        if robot is not None:
-            raise ValueError(f"kind {kind!r} is fleet-wide: robot must be None, got {robot!r}")
         return BATCH_TOPIC_HEAD + kind
     if robot is None:
-        if kind != "event":
-            raise ValueError(f"kind {kind!r} needs a robot id (only events may have robot None)")
         return SERVER_EVENTS_TOPIC
     return f"/robot/{robot}/{kind}"
+
+
+def bad_record(kind: str, robot: str | None) -> str:
+    """Why (kind, robot) is not a record (the message of the ValueError)."""
+    if kind not in KINDS:
+        return f"unknown record kind {kind!r}; known: {', '.join(KINDS)}"
+    if robot is None:
+        return f"kind {kind!r} needs a robot id (robot None: events and {', '.join(BATCH_KINDS)} only)"
+    return f"kind {kind!r} is fleet-wide: robot must be None, got {robot!r}"
 
 
 def parse_topic(topic: str) -> tuple[str, str | None] | None:

@@ -26,7 +26,7 @@ from mcap.writer import CompressionType
 
 from service.recording import codec_bridge
 from service.recording.fastwriter import FastWriter
-from service.recording.layout import BATCH_KINDS, KINDS, log_file_name, topic_for
+from service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -79,9 +79,7 @@ class McapRecorder:
         self.server_id = server_id
         self.session = uuid.uuid4().hex[:8]
         self._on_event = on_event
-        self._kinds = frozenset(KINDS)
-        self._robot_kinds = frozenset(KINDS) - frozenset(BATCH_KINDS) - {"event"}  # need a robot id
-        self._fleet_kinds = frozenset(BATCH_KINDS)  # need robot None
+        self._shapes = RECORD_SHAPES
 
         # Producer side: deque.append/popleft are atomic under the GIL; the length check before the
         # append can overshoot queue_size by at most the number of producer threads.
@@ -126,10 +124,8 @@ class McapRecorder:
 
         ``message`` may also be the msgpack bytes of the message as they went over the wire
         (the server passes the request and reply payloads it already has: no second encoding)."""
-        if kind not in self._kinds or (robot is None and kind in self._robot_kinds) or (
-                robot is not None and kind in self._fleet_kinds):
-            raise ValueError(f"bad record kind {kind!r} for robot {robot!r}; kinds: {', '.join(KINDS)} "
-                             f"(robot None: events and {', '.join(BATCH_KINDS)} only)")
+        if (kind, robot is None) not in self._shapes:
+            raise ValueError(bad_record(kind, robot))
         q = self._queue
         if len(q) >= self.queue_size or self._closed:
             self._dropped_queue_full += 1
@@ -218,9 +214,9 @@ class McapRecorder:
             # Sleep until the next flush, or until record() says WRITE_SLICE records are waiting.
             # Writing a whole interval at once held the GIL for ~1 ms bursts that predicts queued
             # behind (11 x 100 Hz, batched: p99 1.9-2.1 ms against 1.2-1.4 ms unrecorded); slices
-            # of a few hundred µs do not, and waking per slice (not every few ms) costs no CPU to
-            # speak of. Either way what is not flushed is in memory: the crash exposure stays one
-            # flush interval.
+            # of a few hundred µs do not (1.56-1.58 ms). The extra wake-ups cost at most a few % of
+            # server CPU in our A/B runs, within their noise. Either way what is not flushed is in
+            # memory: the crash exposure stays one flush interval.
             self._wake.wait(max(0.0, next_flush - time.monotonic()))
             self._wake.clear()
         self._finish_file()
