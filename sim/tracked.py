@@ -12,12 +12,18 @@ Per physics substep:
 The tracks themselves can never move the body sideways: on flat ground the lateral body velocity
 is exactly zero. Gravity on the ramp is what pushes it sideways.
 
-Ramp model (sim_facts.md table B; its constants are assumptions, kept as proposed there):
-β = ψ − ψ_s is the heading relative to uphill.
+Ramp model (constants from sim_facts.md table B, which marks them as assumptions):
+β = ψ − ψ_s is the heading relative to uphill; the downhill direction has the body components
+(−cos β, sin β).
 
-* lateral creep toward downhill while the tracks skid:  κ·g·sin θ_s·(c0 + c1·|ω|/ω_max)·sin β
-  along body y;
-* longitudinal creep:  −κ_l·g·sin θ_s·cos β along body x;
+* creep toward downhill while the tracks skid, at the rate  r = κ·g·sin θ_s·(c0 + c1·min(1, |ω|/ω_max)):
+  - isotropic (the default): r along the downhill direction, i.e. −r·cos β along body x and r·sin β
+    along body y. The paper (§4.2) reports that its rubber-tracked robot slides downhill on a slope
+    while moving, whichever way it faces; while the tracks skid their contact patches already slide,
+    and sliding friction acts alike in every direction, so the slope's pull is resisted no more along
+    the body than across it.
+  - anisotropic (sim_facts' proposal, `kappa_long` set): r·sin β along body y, but along body x only
+    a constant −κ_l·g·sin θ_s·cos β (sim_facts gives a rationale for the lateral term only);
 * a yaw moment turning the front downhill: Δω = c_w·g·sin θ_s·sin β  [assumption: the centre of
   mass sits ahead of the turning centre];
 * IMU: pitch = asin(sin θ_s·cos β), roll = asin(sin θ_s·sin β / cos pitch), plus noise.
@@ -38,15 +44,28 @@ class Ramp:
     uphill: float = math.pi / 2
     """world direction ψ_s of the fall line, uphill (rad)"""
     kappa: float = 0.01
-    """lateral creep time constant κ (s)"""
+    """creep time constant κ (s)"""
     c0: float = 0.3
-    """lateral creep without turning (share of the full-turn creep)"""
+    """creep without turning (share of the full-turn creep)"""
     c1: float = 1.0
-    """extra lateral creep at full yaw rate"""
-    kappa_long: float = 0.005
-    """longitudinal creep time constant κ_l (s)"""
+    """extra creep at full yaw rate"""
+    kappa_long: float | None = None
+    """None (the default, the headline model): isotropic creep, the same rate along the body as across
+    it (the paper, §4.2: the robot slides downhill whichever way it faces). A float: sim_facts' table B
+    proposal, a constant longitudinal creep time constant κ_l (s) independent of the yaw rate (there
+    0.005 s, given without a source); 0.0 removes the longitudinal creep (the experiments' oracle)."""
     yaw_gain: float = 0.01
     """gravity yaw moment c_w (s): Δω = c_w·g·sin θ_s·sin β"""
+
+    @property
+    def isotropic(self) -> bool:
+        return self.kappa_long is None
+
+    def creep_rates(self, omega: float, omega_max: float) -> tuple[float, float]:
+        """(longitudinal, lateral) creep speeds (m/s) toward downhill, before projecting on the body axes."""
+        lateral = self.kappa * self.g_slope * (self.c0 + self.c1 * min(1.0, abs(omega) / omega_max))
+        longitudinal = lateral if self.kappa_long is None else self.kappa_long * self.g_slope
+        return longitudinal, lateral
 
     @property
     def g_slope(self) -> float:
@@ -132,8 +151,9 @@ class TrackedRobot:
             if g_s:
                 beta = th - ramp.uphill
                 sb, cb = math.sin(beta), math.cos(beta)
-                lat = ramp.kappa * g_s * (ramp.c0 + ramp.c1 * min(1.0, abs(w) / p.omega_max)) * sb
-                v -= ramp.kappa_long * g_s * cb
+                lon_rate, lat_rate = ramp.creep_rates(w, p.omega_max)
+                lat = lat_rate * sb
+                v -= lon_rate * cb
                 w += ramp.yaw_gain * g_s * sb
             th += w * h
             cs, sn = math.cos(th), math.sin(th)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -71,26 +72,58 @@ def test_unknown_experiment_is_a_clear_error(capsys):
     assert "invalid choice: 'nosuch'" in capsys.readouterr().err
 
 
+def test_ramp_oracle_plant_is_exact_compensation_for_both_creep_models():
+    from sim.experiments import ramp
+    from sim.tracked import TrackedRobot
+
+    assert ramp.RAMP.isotropic and ramp.SIM_FACTS_RAMP.kappa_long == 0.005  # the headline and the proposal
+    for model in (ramp.RAMP, ramp.SIM_FACTS_RAMP):
+        o = ramp.oracle_ramp(model)
+        assert not o.isotropic and o.kappa_long == 0.0 and o.yaw_gain == 0.0
+        for heading in (0.3, 1.9, -2.4):  # the lateral creep is untouched, the longitudinal one gone
+            no_yaw_moment = replace(model, yaw_gain=0.0)  # so that both robots keep the same heading
+            real, exact = (TrackedRobot(replace(ramp.ORACLE_PLANT, ramp=r)) for r in (no_yaw_moment, o))
+            for robot in (real, exact):
+                robot.reset(heading=heading)
+                robot.step([0.0, 0.3])
+            assert exact.v_body[0] == 0.0 and real.v_body[0] != 0.0
+            assert exact.v_body[1] == real.v_body[1] != 0.0
+    # over a full turn the longitudinal share of the creep is what the tracks can cancel: ½ when isotropic
+    assert ramp.lateral_share(ramp.RAMP) == 0.5
+    assert ramp.lateral_share(ramp.SIM_FACTS_RAMP) == pytest.approx(0.013 / (0.013 + 0.005))
+
+
 def test_ramp_quick_splits_the_drift_and_the_imu_learner_reaches_the_oracle():
     from sim.experiments import ramp
     from sim.experiments.common import Options
 
     res = ramp.run(Options(quick=True))
-    for rows in [*res["results"].values(), [res["oracle"], res["flat_none"]]]:
-        for r in rows:  # the along-body and across-body parts add up to the displacement
-            assert r["drift_longitudinal_downhill_m"] + r["drift_lateral_downhill_m"] == pytest.approx(
-                r["drift_downhill_m"], abs=1e-9)
-            assert r["drift_longitudinal_m"] + r["drift_lateral_m"] >= r["drift_m"] - 1e-9
-    oracle = res["oracle"]
-    # no longitudinal motion at all; the split (per tick, at the mid heading) leaks ~0.1 % of the lateral part
-    assert oracle["drift_longitudinal_m"] < 0.005 * oracle["drift_lateral_m"]
-    assert abs(oracle["heading_err_end_deg"]) < 1.0
-    assert oracle["drift_lateral_m"] > 0.2  # the lateral creep is out of reach of any compensation
-    without, with_imu = res["results"]["lwpr"][-1], res["results"]["lwpr+imu"][-1]
-    # roll/pitch let the learner cancel the heading-dependent longitudinal creep; what is left is lateral
-    assert with_imu["drift_longitudinal_m"] < 0.1 * without["drift_longitudinal_m"]
-    assert with_imu["drift_m"] == pytest.approx(oracle["drift_m"], rel=0.1)
-    s = res["summary"]
-    # the attainable cut is the oracle's, measured against the learner without IMU in its last iteration
-    assert s["lwpr"]["attainable_reduction_pct"] == pytest.approx(100 * (1 - oracle["drift_m"] / without["drift_m"]))
-    assert s["lwpr"]["residual_longitudinal_m"] == with_imu["drift_longitudinal_m"]
+    assert res["model"] == "isotropic" and res["ramp"]["kappa_long"] is None
+    aniso = res["anisotropic"]
+    assert aniso["model"] == "anisotropic" and aniso["ramp"]["kappa_long"] == 0.005
+    bounds = {}
+    for block in (res, aniso):
+        for rows in [*block["results"].values(), [block["oracle"]]]:
+            for r in rows:  # the along-body and across-body parts add up to the displacement
+                assert r["drift_longitudinal_downhill_m"] + r["drift_lateral_downhill_m"] == pytest.approx(
+                    r["drift_downhill_m"], abs=1e-9)
+                assert r["drift_longitudinal_m"] + r["drift_lateral_m"] >= r["drift_m"] - 1e-9
+        oracle = block["oracle"]
+        # no longitudinal motion at all; the split (per tick, at the mid heading) leaks ~0.1 % of the lateral part
+        assert oracle["drift_longitudinal_m"] < 0.005 * oracle["drift_lateral_m"]
+        assert abs(oracle["heading_err_end_deg"]) < 1.0
+        assert oracle["drift_lateral_m"] > 0.2  # the lateral creep is out of reach of any compensation
+        without, with_imu = block["results"]["lwpr"][-1], block["results"]["lwpr+imu"][-1]
+        # roll/pitch let the learner cancel the heading-dependent longitudinal creep; what is left is lateral
+        assert with_imu["drift_longitudinal_m"] < 0.1 * without["drift_longitudinal_m"]
+        assert with_imu["drift_m"] == pytest.approx(oracle["drift_m"], rel=0.1)
+        s = block["summary"]
+        # the attainable cut is the oracle's, measured against the learner without IMU in its last iteration
+        assert s["lwpr"]["attainable_reduction_pct"] == pytest.approx(100 * (1 - oracle["drift_m"] / without["drift_m"]))
+        assert s["lwpr"]["residual_longitudinal_m"] == with_imu["drift_longitudinal_m"]
+        bounds[block["model"]] = s["lwpr"]["attainable_reduction_pct"]
+    # the lateral creep is the same in both models, so is the oracle; the bound follows the longitudinal share
+    assert res["oracle"]["drift_m"] == pytest.approx(aniso["oracle"]["drift_m"], rel=1e-9)
+    assert 40 < bounds["isotropic"] < 55 and 20 < bounds["anisotropic"] < 30
+    text = ramp.markdown(res)
+    assert "### isotropic creep (headline)" in text and "### Both creep models" in text

@@ -95,8 +95,9 @@ def test_tracked_skid_icr_factor_slows_the_turn():
     assert robot.v_body[2] == pytest.approx(0.3 / 1.3, rel=1e-6)
 
 
-def test_ramp_slides_downhill_and_imu_sees_the_slope():
-    ramp = Ramp(slope_deg=18.0)
+@pytest.mark.parametrize("kappa_long", [None, 0.005], ids=["isotropic", "anisotropic"])
+def test_ramp_slides_downhill_and_imu_sees_the_slope(kappa_long):
+    ramp = Ramp(slope_deg=18.0, kappa_long=kappa_long)
     roll, pitch = ramp.attitude(ramp.uphill)  # facing uphill: nose up, no roll
     assert pitch == pytest.approx(math.radians(18.0)) and roll == pytest.approx(0.0, abs=1e-12)
     roll, pitch = ramp.attitude(ramp.uphill - math.pi / 2)  # side-on
@@ -106,6 +107,57 @@ def test_ramp_slides_downhill_and_imu_sees_the_slope():
         robot.step([0.0, 0.3])
     downhill = -(robot.pose[0] * math.cos(ramp.uphill) + robot.pose[1] * math.sin(ramp.uphill))
     assert downhill > 0.05
+
+
+def _world_creep(ramp: Ramp, heading: float, cmd: tuple[float, float], icr_factor: float = 1.3,
+                 ticks: int = 8) -> tuple[float, float, float]:
+    """(downhill, cross-slope) world speed of the creep after a few ticks of a command that moves the tracks
+    in opposite directions only (no forward drive), and the rate the model should give (no yaw moment)."""
+    robot = TrackedRobot(TrackedParams(ramp=ramp, icr_factor=icr_factor))
+    robot.reset(heading=heading)
+    for _ in range(ticks):
+        robot.step(cmd)
+    v, lat, w = robot.v_body
+    c, s = math.cos(robot.theta), math.sin(robot.theta)
+    vx, vy = c * v - s * lat, s * v + c * lat
+    up = (math.cos(ramp.uphill), math.sin(ramp.uphill))
+    rate = ramp.kappa * ramp.g_slope * (ramp.c0 + ramp.c1 * min(1.0, abs(w) / TrackedParams().omega_max))
+    return -(vx * up[0] + vy * up[1]), -vx * up[1] + vy * up[0], rate
+
+
+@pytest.mark.parametrize("cmd", [(0.0, 0.0), (0.0, 0.3), (0.0, -0.15)], ids=["still", "turning", "turning-back"])
+def test_isotropic_creep_points_downhill_whatever_the_heading(cmd):
+    ramp = Ramp(slope_deg=18.0, yaw_gain=0.0)  # no gravity yaw moment: ω stays the commanded one
+    assert ramp.isotropic
+    for heading in np.linspace(-math.pi, math.pi, 13):
+        down, cross, rate = _world_creep(ramp, float(heading), cmd)
+        # the creep is computed at the heading of the last substep's start: 1.5 mrad behind at 0.3 rad/s
+        assert abs(cross) < 2e-3 * down
+        assert down == pytest.approx(rate, rel=2e-3)
+    # it grows with the yaw rate: at 0.3 rad/s (reached without ICR loss) the full c0 + c1, standing still c0
+    turning = _world_creep(ramp, 0.0, (0.0, 0.3), icr_factor=1.0, ticks=40)[0]
+    assert turning / _world_creep(ramp, 0.0, (0.0, 0.0))[0] == pytest.approx((ramp.c0 + ramp.c1) / ramp.c0, rel=1e-3)
+
+
+def test_anisotropic_creep_keeps_the_lateral_term_and_weakens_the_longitudinal_one():
+    iso = Ramp(slope_deg=18.0, yaw_gain=0.0)
+    aniso = Ramp(slope_deg=18.0, yaw_gain=0.0, kappa_long=0.005)
+    assert not aniso.isotropic
+    # side-on (β = −90°) only the lateral term acts, and it is the same in both models, toward downhill
+    a, b = TrackedRobot(TrackedParams(ramp=iso)), TrackedRobot(TrackedParams(ramp=aniso))
+    for r in (a, b):
+        r.reset(heading=iso.uphill - math.pi / 2)  # body y points uphill here
+        r.step([0.0, 0.0])
+    assert a.v_body[1] == b.v_body[1] < 0
+    # facing downhill only the longitudinal term acts: the proposal's is the constant κ_l, weaker than κ·c0
+    for r in (a, b):
+        r.reset(heading=iso.uphill + math.pi)
+        r.step([0.0, 0.0])
+    assert b.v_body[0] == pytest.approx(0.005 * iso.g_slope, rel=1e-9)
+    assert a.v_body[0] == pytest.approx(iso.kappa * iso.c0 * iso.g_slope, rel=1e-9)
+    # diagonal to the slope while turning, the proposal's creep leaves the fall line
+    down, cross, _ = _world_creep(aniso, iso.uphill + math.pi / 4, (0.0, 0.3))
+    assert down > 0 and abs(cross) > 0.2 * down
 
 
 # ----------------------------------------------------------------------------- sensing and delay

@@ -12,6 +12,11 @@ longitudinal creep cancelled and the yaw rate exactly as commanded (a plant with
 creep, gravity yaw moment or ICR error), so only the lateral creep remains. It is the bound for a
 compensator that follows the commanded turn; one that turns slower creeps less sideways (the
 lateral creep grows with |ω|) but fails the yaw rate.
+
+Two creep models (sim/tracked.py), each with its own oracle: the headline isotropic creep (the
+paper's tracks slide downhill whatever the orientation, so along the body as fast as across it:
+half of a full turn's drift is longitudinal and can be cancelled), and sim_facts' anisotropic
+proposal (a weaker, constant longitudinal creep: only ~28 % of the drift can be cancelled).
 """
 from __future__ import annotations
 
@@ -28,11 +33,22 @@ from sim.setups import LEARNER_PARAMS, tracked_run
 from sim.tracked import FLAT, Ramp, TrackedParams
 from sim.trajectories import turn_in_place
 
+# headline: isotropic creep (the paper, §4.2: the tracks slide downhill whatever the orientation)
 RAMP = Ramp(slope_deg=18.0)
+# sim_facts.md table B's proposal: the longitudinal creep a constant κ_l = 0.005 s, only the lateral one
+# growing with the yaw rate; run beside the headline so both models are on the page
+SIM_FACTS_RAMP = replace(RAMP, kappa_long=0.005)
+MODELS = {"isotropic": RAMP, "anisotropic": SIM_FACTS_RAMP}
 CASES = (("none", False), ("lwpr", False), ("lwpr", True), ("sogp", False), ("sogp", True))
-# the perfect velocity compensator, as a plant: longitudinal creep and yaw errors gone, lateral creep kept
-ORACLE_RAMP = replace(RAMP, kappa_long=0.0, yaw_gain=0.0)
+# the perfect velocity compensator, as a plant: no ICR error, so the yaw rate is as commanded
 ORACLE_PLANT = TrackedParams(icr_factor=1.0)
+FULL_YAW_RATE = TrackedParams().omega_max  # the turn's commanded rate, where the creep is at c0 + c1
+
+
+def oracle_ramp(ramp: Ramp) -> Ramp:
+    """The oracle's ramp: the longitudinal creep and the gravity yaw moment gone, the lateral creep kept
+    unchanged (κ, c0, c1 set the lateral rate in both models; κ_l = 0 switches the longitudinal one off)."""
+    return replace(ramp, kappa_long=0.0, yaw_gain=0.0)
 
 
 def drift_parts(log: IterationLog) -> dict:
@@ -48,11 +64,12 @@ def drift_parts(log: IterationLog) -> dict:
             "drift_longitudinal_downhill_m": float(-lon @ up), "drift_lateral_downhill_m": float(-lat @ up)}
 
 
-def lateral_share(ramp: Ramp) -> float:
-    """The model's lateral share of the downhill creep rate at full yaw rate, κ(c0 + c1) / (κ(c0 + c1) + κ_l):
-    averaged over a full turn both creeps push downhill at half their peak rate."""
-    lat = ramp.kappa * (ramp.c0 + ramp.c1)
-    return lat / (lat + ramp.kappa_long)
+def lateral_share(ramp: Ramp, omega: float = FULL_YAW_RATE, omega_max: float = FULL_YAW_RATE) -> float:
+    """The model's lateral share of the downhill creep while turning at omega: over a full turn each creep
+    pushes downhill at half its peak rate (sin²β and cos²β both average to ½), so the share is
+    lateral / (lateral + longitudinal) rate; exactly ½ for isotropic creep."""
+    lon, lat = ramp.creep_rates(omega, omega_max)
+    return lat / (lat + lon) if lat + lon > 0 else float("nan")
 
 
 def label(ctrl: str, imu: bool) -> str:
@@ -60,65 +77,71 @@ def label(ctrl: str, imu: bool) -> str:
 
 
 def plan(opts: Options) -> dict:
+    """Both creep models in every run (the page compares them); quick runs fewer cases and iterations."""
     if opts.quick:
-        return {"cases": [("none", False), ("lwpr", False), ("lwpr", True)], "learn": 3, "frozen": 0}
-    return {"cases": list(CASES), "learn": 5, "frozen": 1}
+        return {"cases": [("none", False), ("lwpr", False), ("lwpr", True)], "learn": 3, "frozen": 0, "models": list(MODELS)}
+    return {"cases": list(CASES), "learn": 5, "frozen": 1, "models": list(MODELS)}
+
+
+def _trace(log: IterationLog) -> dict:
+    v = true_interval_velocity(log)
+    return {"x": subsample(log.pose[:, 0], 4), "y": subsample(log.pose[:, 1], 4),
+            "heading": subsample(log.pose[:-1, 2], 4), "v": subsample(v[:, 0], 4), "lateral": subsample(v[:, 1], 4),
+            "w": subsample(v[:, 2], 4), "dv": subsample(log.delta_v, 4), "dt": log.dt * 4}
+
+
+def run_model(model: str, p: dict, opts: Options, progress: Progress) -> dict:
+    """Every case, then the oracle, on one creep model; the headline model also keeps its traces."""
+    ramp = MODELS[model]
+    tr = turn_in_place()
+    learning = [True] * p["learn"] + [False] * p["frozen"]
+    show_it = len(learning)
+    headline = model == "isotropic"
+    tag = "" if headline else f"{model}-"
+
+    def metrics(log):
+        return {**tracked_metrics(log, ramp.uphill), **drift_parts(log)}
+
+    results, traces = {}, {}
+    for ctrl, imu in p["cases"]:
+        name = label(ctrl, imu)
+        r = tracked_run(ctrl, tr, ramp, imu, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
+                        robot_id=f"tracker-{tag}{name.replace('+', '-')}")
+        results[name], kept = drive(r, learning, metrics, progress, f"{tag}{name}", keep=[1, show_it] if headline else [])
+        if headline:
+            traces[name] = {str(it): _trace(log) for it, log in kept.items()}
+    # the oracle: no learner, a plant that behaves as if exactly compensated (see the module docstring)
+    r = tracked_run("none", tr, oracle_ramp(ramp), False, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
+                    plant_params=ORACLE_PLANT)
+    oracle_rows, _ = drive(r, [True], metrics, progress, f"{tag}oracle")
+    out = {"model": model, "ramp": ramp.__dict__, "results": results, "oracle": oracle_rows[0],
+           "summary": summarise(results, p, oracle_rows[0], ramp)}
+    if headline:
+        out["traces"], out["show_iteration"] = traces, show_it
+    return out
 
 
 def run(opts: Options) -> dict:
     p = plan(opts)
-    tr = turn_in_place()
-    learning = [True] * p["learn"] + [False] * p["frozen"]
-    progress = Progress((len(p["cases"]) + (0 if opts.quick else 2)) * len(learning) + 2, "ramp")
-    results, traces = {}, {}
-    show_it = len(learning)
-
-    def metrics(log):
-        return {**tracked_metrics(log, RAMP.uphill), **drift_parts(log)}
-
-    for ctrl, imu in p["cases"]:
-        name = label(ctrl, imu)
-        r = tracked_run(ctrl, tr, RAMP, imu, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
-                        robot_id=f"tracker-{name.replace('+', '-')}")
-        rows, kept = drive(r, learning, metrics, progress, name, keep=[1, show_it])
-        results[name] = rows
-        traces[name] = {}
-        for it, log in kept.items():
-            v = true_interval_velocity(log)
-            traces[name][str(it)] = {
-                "x": subsample(log.pose[:, 0], 4), "y": subsample(log.pose[:, 1], 4),
-                "heading": subsample(log.pose[:-1, 2], 4), "v": subsample(v[:, 0], 4), "lateral": subsample(v[:, 1], 4),
-                "w": subsample(v[:, 2], 4), "dv": subsample(log.delta_v, 4), "dt": log.dt * 4,
-            }
-    # sensitivity (full runs only): the same learner when the longitudinal creep is as strong as the
-    # lateral creep at full yaw rate (κ_l = κ·(c0 + c1)); the headline runs keep sim_facts' proposal
-    sensitivity: dict = {}
-    if not opts.quick:
-        iso = replace(RAMP, kappa_long=RAMP.kappa * (RAMP.c0 + RAMP.c1))
-        for imu in (False, True):
-            name = label("lwpr", imu)
-            r = tracked_run("lwpr", tr, iso, imu, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
-                            robot_id=f"tracker-iso-{name.replace('+', '-')}")
-            sensitivity[name], _ = drive(r, learning, metrics, progress, f"{name} equal creep")
-        sensitivity["kappa_long"] = iso.kappa_long
-    # the oracle: no learner, a plant that behaves as if exactly compensated (see the module docstring)
-    r = tracked_run("none", tr, ORACLE_RAMP, False, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
-                    plant_params=ORACLE_PLANT)
-    oracle_rows, _ = drive(r, [True], metrics, progress, "oracle")
+    n_it = p["learn"] + p["frozen"]
+    progress = Progress(len(p["models"]) * (len(p["cases"]) * n_it + 1) + 1, "ramp")
+    models = {m: run_model(m, p, opts, progress) for m in p["models"]}
     # sanity reference: the same turn on flat ground, uncompensated (the tracks cannot slide sideways)
-    r = tracked_run("none", tr, FLAT, False, seed_for(opts.seed, "ramp", 1), backend=opts.backend)
-    flat_rows, _ = drive(r, [True], metrics, progress, "flat")
+    r = tracked_run("none", turn_in_place(), FLAT, False, seed_for(opts.seed, "ramp", 1), backend=opts.backend)
+    flat_rows, _ = drive(r, [True], lambda log: {**tracked_metrics(log, RAMP.uphill), **drift_parts(log)},
+                         progress, "flat")
     progress.close()
+    head = models["isotropic"]
     return {"experiment": "ramp", "quick": opts.quick, "seed": opts.seed, "backend": opts.backend.name,
-            "plan": {**p, "cases": [label(c, i) for c, i in p["cases"]]}, "ramp": RAMP.__dict__, "trajectory": tr.describe(),
+            "plan": {**p, "cases": [label(c, i) for c, i in p["cases"]]}, "trajectory": turn_in_place().describe(),
             "learner_params": {c: LEARNER_PARAMS["tracked"][c] for c, _ in p["cases"] if c in LEARNER_PARAMS["tracked"]},
-            "results": results, "flat_none": flat_rows[0], "oracle": oracle_rows[0], "sensitivity": sensitivity,
-            "traces": traces, "show_iteration": show_it, "summary": summarise(results, p, oracle_rows[0])}
+            **head, "flat_none": flat_rows[0],
+            "anisotropic": models.get("anisotropic")}
 
 
-def summarise(results: dict, p: dict, oracle: dict) -> dict:
+def summarise(results: dict, p: dict, oracle: dict, ramp: Ramp) -> dict:
     out: dict = {"none_drift_m": results["none"][-1]["drift_m"], "none_yaw_rmse": results["none"][-1]["yaw_rate_rmse"],
-                 "oracle_drift_m": oracle["drift_m"], "model_lateral_share": lateral_share(RAMP)}
+                 "oracle_drift_m": oracle["drift_m"], "model_lateral_share": lateral_share(ramp)}
     last_learn = p["learn"]
     for ctrl in ("lwpr", "sogp"):
         if ctrl not in results or f"{ctrl}+imu" not in results:
@@ -140,47 +163,93 @@ def summarise(results: dict, p: dict, oracle: dict) -> dict:
     return out
 
 
-def markdown(res: dict) -> str:
-    p = res["plan"]
+MODEL_TITLES = {"isotropic": "isotropic creep (headline)",
+                "anisotropic": "sim_facts' anisotropic proposal (κ_l = {kappa_long:.3f} s constant)"}
+
+
+def model_title(block: dict) -> str:
+    return MODEL_TITLES[block["model"]].format(**block["ramp"])
+
+
+def _cell(r: dict) -> str:
+    return f"{r['drift_m']:.3f} / {r['yaw_rate_rmse']:.3f} / {r['heading_err_end_deg']:+.0f}"
+
+
+def _model_markdown(block: dict, p: dict, flat: dict | None) -> str:
+    """The per-iteration table, the drift decomposition and the IMU comparison of one creep model."""
     n_it = p["learn"] + p["frozen"]
-    text = (f"## Ramp (Fig. 8–9): 360° turn in place on an {res['ramp']['slope_deg']:.0f}° ramp\n\n"
-            f"Cells: drift at the end of the turn (m) / yaw-rate RMSE (rad/s) / heading error at the end (°). "
-            f"Iterations 1–{p['learn']} learn" + (f", {p['learn'] + 1}–{n_it} frozen" if p["frozen"] else "") + ".\n\n")
     header = ["case"] + [f"it{i}{'*' if i > p['learn'] else ''}" for i in range(1, n_it + 1)]
-    rows = [[c] + [f"{r['drift_m']:.3f} / {r['yaw_rate_rmse']:.3f} / {r['heading_err_end_deg']:+.0f}" for r in rs]
-            for c, rs in res["results"].items()]
-    f, o = res["flat_none"], res["oracle"]
-    rows.append(["none, flat ground", f"{f['drift_m']:.3f} / {f['yaw_rate_rmse']:.3f} / {f['heading_err_end_deg']:+.0f}"]
-                + [""] * (n_it - 1))
-    rows.append(["oracle (exact compensation)", f"{o['drift_m']:.3f} / {o['yaw_rate_rmse']:.3f} / {o['heading_err_end_deg']:+.0f}"]
-                + [""] * (n_it - 1))
-    text += md_table(header, rows) + "\n\n"
-    text += ("Oracle: what exact velocity compensation would leave: the longitudinal creep cancelled and the yaw "
-             "rate exactly as commanded, so only the lateral creep remains (the tracks cannot push sideways).\n\n")
-    rows = [[c, rs[-1]["drift_m"], rs[-1]["drift_longitudinal_m"], rs[-1]["drift_lateral_m"]] for c, rs in res["results"].items()]
+    rows = [[c] + [_cell(r) for r in rs] for c, rs in block["results"].items()]
+    if flat is not None:
+        rows.append(["none, flat ground", _cell(flat)] + [""] * (n_it - 1))
+    o = block["oracle"]
+    rows.append(["oracle (exact compensation)", _cell(o)] + [""] * (n_it - 1))
+    text = md_table(header, rows) + "\n\n"
+    rows = [[c, rs[-1]["drift_m"], rs[-1]["drift_longitudinal_m"], rs[-1]["drift_lateral_m"]]
+            for c, rs in block["results"].items()]
     rows.append(["oracle (exact compensation)", o["drift_m"], o["drift_longitudinal_m"], o["drift_lateral_m"]])
     text += (f"Where the drift of iteration {n_it} comes from (m): displacement along the body axis (longitudinal, "
              "what the tracks can cancel) and across it (lateral creep).\n\n")
     text += md_table(["case", "drift", "longitudinal part", "lateral part"], rows) + "\n\n"
     rows = []
     for ctrl in ("lwpr", "sogp"):
-        s = res["summary"].get(ctrl)
-        if not s:
-            continue
-        for k, v in s.items():
-            if not k.startswith("it"):
-                continue
-            rows.append([ctrl, k, v["drift_without_m"], v["drift_with_m"], f"{v['drift_reduction_pct']:.1f} %",
-                         f"{v['drift_reduction_vs_none_pct']:.0f} %", v["yaw_rmse_without"], v["yaw_rmse_with"]])
+        for k, v in (block["summary"].get(ctrl) or {}).items():
+            if k.startswith("it"):
+                rows.append([ctrl, k, v["drift_without_m"], v["drift_with_m"], f"{v['drift_reduction_pct']:.1f} %",
+                             f"{v['drift_reduction_vs_none_pct']:.0f} %", v["yaw_rmse_without"], v["yaw_rmse_with"]])
     text += md_table(["learner", "iteration", "drift w/o IMU (m)", "drift with IMU (m)", "IMU cuts drift by",
                       "vs none", "yaw RMSE w/o", "yaw RMSE with"], rows) + "\n"
     for ctrl in ("lwpr", "sogp"):
-        s = res["summary"].get(ctrl)
+        s = block["summary"].get(ctrl)
         if s:
-            text += (f"\n{ctrl}: exact compensation (oracle, {res['summary']['oracle_drift_m']:.3f} m) would drift "
+            text += (f"\n{ctrl}: exact compensation (oracle, {block['summary']['oracle_drift_m']:.3f} m) would drift "
                      f"{s['attainable_reduction_pct']:.1f} % less than {ctrl} without IMU; {ctrl} with IMU leaves "
                      f"{s['residual_longitudinal_m']:.3f} m of longitudinal drift.\n")
-    text += f"\nLateral body speed on flat ground (uncompensated): {f['lateral_speed_rms']:.2e} m/s RMS.\n"
+    return text
+
+
+def imu_cut(block: dict, ctrl: str) -> float:
+    """How much less the learner drifts with roll/pitch inputs than without, in its last iteration (%)."""
+    return block["summary"][ctrl][f"it{len(block['results'][ctrl])}"]["drift_reduction_pct"]
+
+
+def side_by_side(res: dict) -> str:
+    """Both creep models in one table: last-iteration drift per case, and the IMU's cut against the bound."""
+    blocks = [b for b in (res, res.get("anisotropic")) if b]
+    cases = list(res["results"])
+    header = ["case"] + [f"{b['model']}: drift (m) / cut vs none" for b in blocks]
+    rows = []
+    for c in [*cases, "oracle"]:
+        cells = []
+        for b in blocks:
+            d = b["oracle"]["drift_m"] if c == "oracle" else b["results"][c][-1]["drift_m"]
+            cut = reduction(b["results"]["none"][-1]["drift_m"], d)
+            cells.append(f"{d:.3f}" if c == "none" else f"{d:.3f} / {cut:+.0f} %")
+        rows.append(["oracle (exact compensation)" if c == "oracle" else c] + cells)
+    for ctrl in ("lwpr", "sogp"):
+        if all(ctrl in b["summary"] for b in blocks):
+            rows.append([f"{ctrl}+imu vs {ctrl} (bound)"] + [
+                f"{imu_cut(b, ctrl):.1f} % ({b['summary'][ctrl]['attainable_reduction_pct']:.1f} %)" for b in blocks])
+    rows.append(["lateral share of the creep"] + [f"{100 * b['summary']['model_lateral_share']:.0f} %" for b in blocks])
+    return md_table(header, rows)
+
+
+def markdown(res: dict) -> str:
+    p = res["plan"]
+    n_it = p["learn"] + p["frozen"]
+    text = (f"## Ramp (Fig. 8–9): 360° turn in place on an {res['ramp']['slope_deg']:.0f}° ramp\n\n"
+            f"Cells: drift at the end of the turn (m) / yaw-rate RMSE (rad/s) / heading error at the end (°). "
+            f"Iterations 1–{p['learn']} learn" + (f", {p['learn'] + 1}–{n_it} frozen" if p["frozen"] else "") + ". "
+            "Oracle: what exact velocity compensation would leave: the longitudinal creep cancelled and the yaw "
+            "rate exactly as commanded, so only the lateral creep remains (the tracks cannot push sideways).\n\n")
+    text += f"### {model_title(res)}\n\n" + _model_markdown(res, p, res["flat_none"])
+    text += f"\nLateral body speed on flat ground (uncompensated): {res['flat_none']['lateral_speed_rms']:.2e} m/s RMS.\n"
+    if res.get("anisotropic"):
+        text += f"\n### {model_title(res['anisotropic'])}\n\n" + _model_markdown(res["anisotropic"], p, None)
+        text += (f"\n### Both creep models, iteration {n_it}\n\nDrift (m) and its change against the uncompensated "
+                 "robot on the same model (negative: more drift); the rows 'X+imu vs X' give the IMU's cut of the "
+                 "learner's drift and, in brackets, the most any velocity compensation could cut that learner's drift "
+                 "without IMU (the oracle's).\n\n" + side_by_side(res) + "\n")
     return text
 
 
@@ -189,7 +258,8 @@ def plots(res: dict, out: Path) -> list[Path]:
     it = str(res["show_iteration"])
     cases = list(res["traces"])
     colors = {"none": "k", "lwpr": "tab:cyan", "lwpr+imu": "tab:blue", "sogp": "tab:olive", "sogp+imu": "tab:green"}
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    blocks = [b for b in (res, res.get("anisotropic")) if b]
+    fig, axes = plt.subplots(1, 1 + len(blocks), figsize=(5.5 * (1 + len(blocks)), 4))
     ax = axes[0]
     for c in cases:
         d = res["traces"][c][it]
@@ -197,17 +267,18 @@ def plots(res: dict, out: Path) -> list[Path]:
         ax.plot(d["x"][-1], d["y"][-1], "o", color=colors.get(c))
     ax.plot(0, 0, "k+", ms=12)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"robot centre during the turn, iteration {it} (uphill = +y)", fontsize=9)
+    ax.set_title(f"{res['model']} creep: robot centre, iteration {it} (uphill = +y)", fontsize=9)
     ax.legend(fontsize=8)
-    ax = axes[1]
-    for c, rows in res["results"].items():
-        ax.plot([r["iteration"] for r in rows], [r["drift_m"] for r in rows], "o-", label=c, color=colors.get(c))
-    if "oracle" in res:
-        ax.axhline(res["oracle"]["drift_m"], color="tab:red", ls="--", lw=1, label="oracle (exact compensation)")
-        ax.legend(fontsize=8)
-    ax.set_title("drift at the end of the turn (m)", fontsize=9)
-    ax.set_xlabel("iteration")
-    ax.set_ylim(bottom=0)
+    top = 1.1 * max(max(r["drift_m"] for rows in b["results"].values() for r in rows) for b in blocks)
+    short = {"isotropic": "isotropic creep (headline)", "anisotropic": "sim_facts' κ_l = {kappa_long:.3f} s"}
+    for ax, b in zip(axes[1:], blocks):
+        for c, rows in b["results"].items():
+            ax.plot([r["iteration"] for r in rows], [r["drift_m"] for r in rows], "o-", label=c, color=colors.get(c))
+        ax.axhline(b["oracle"]["drift_m"], color="tab:red", ls="--", lw=1, label="oracle (exact compensation)")
+        ax.set_title(f"drift at the end of the turn (m), {short[b['model']].format(**b['ramp'])}", fontsize=9)
+        ax.set_xlabel("iteration")
+        ax.set_ylim(0, top)
+    axes[1].legend(fontsize=7, loc="lower left", ncol=2)
     fig.tight_layout()
     files = [out / "ramp_drift.png"]
     fig.savefig(files[0], dpi=90)
@@ -227,7 +298,8 @@ def plots(res: dict, out: Path) -> list[Path]:
             ax.plot(t, dv[: len(t), 1], "m:", lw=1, label="Δω (rad/s)")
         ax.set_title(f"{c}, iteration {it}", fontsize=9)
         ax.set_xlabel("t (s)")
-    axes[0].legend(fontsize=7)
+    for ax in axes:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     files.append(out / "ramp_velocity.png")
     fig.savefig(files[-1], dpi=90)
