@@ -236,6 +236,47 @@ def test_fast_writer_writes_the_same_bytes_as_mcap():
     assert write(FastWriter, "batch") == reference
 
 
+def test_fast_writer_at_another_zstd_level_keeps_every_message(tmp_path):
+    """The live log uses zstd level 1 (cheaper chunks): a different compressed stream, the same
+    records; mcap's own reader reads it back message for message, and bad levels are refused."""
+    import io
+    import random
+
+    from mcap.writer import Writer
+
+    from service.recording.fastwriter import FastWriter
+
+    rnd = random.Random(5)
+    msgs = [(rnd.randint(1, 3), 50_000 + 3 * i, rnd.randbytes(rnd.randint(0, 400)), i) for i in range(2000)]
+
+    def write(w):
+        w.start(profile="", library="x")
+        for topic in ("/a", "/b", "/c"):
+            w.register_channel(topic, "msgpack", 0)
+        for k in range(0, len(msgs), 50):
+            if isinstance(w, FastWriter):
+                w.add_messages_fast(msgs[k:k + 50])
+            else:
+                for cid, t, data, seq in msgs[k:k + 50]:
+                    w.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
+            if k % 300 == 0:
+                w.flush()
+        w.finish()
+
+    def read(raw):
+        r = make_reader(io.BytesIO(raw))
+        assert {c.compression for c in r.get_summary().chunk_indexes} == {"zstd"}
+        return [(ch.id, m.log_time, m.data, m.sequence) for _, ch, m in r.iter_messages(log_time_order=False)]
+
+    ref_buf, fast_buf = io.BytesIO(), io.BytesIO()
+    write(Writer(ref_buf, chunk_size=8 * 1024))
+    write(FastWriter(fast_buf, chunk_size=8 * 1024, zstd_level=1))
+    assert fast_buf.getvalue() != ref_buf.getvalue()  # level 1 really is another stream
+    assert read(fast_buf.getvalue()) == read(ref_buf.getvalue()) == msgs
+    with pytest.raises(ValueError, match="zstd_level"):
+        McapRecorder(tmp_path / "bad", zstd_level=0)
+
+
 def test_wire_bytes_are_recorded_as_they_are(tmp_path):
     from schemas import codec
 

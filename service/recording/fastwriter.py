@@ -4,24 +4,37 @@
 through several small Python calls: ~10 µs per message here, which at the SSL load (≈5 000
 records/s) is most of what recording costs the server. :class:`FastWriter` writes the message
 record with ONE struct.pack into the same chunk buffer and updates the same statistics and
-message index (whose entries it also packs in one call), so the file is byte-for-byte what ``Writer.add_message`` would write (a test
-checks that). It relies on the Writer's private attributes of mcap 1.6; if they are not there
-(another mcap version), ``fast`` is False and the plain ``add_message`` is used.
+message index (whose entries it also packs in one call), so the file is byte-for-byte what
+``Writer.add_message`` would write (a test checks that).
+
+It also ends chunks itself (the same records as Writer's chunk finalisation) with one zstd
+compressor kept for the file's life, at a chosen level: Writer calls ``zstandard.compress``, which
+sets up a new context per chunk at level 3. At the default level the bytes stay Writer's; the
+recorder uses level 1 (see writer.py). It relies on the Writer's private attributes of mcap 1.6;
+if they are not there (another mcap version), ``fast`` is False and Writer's own code is used.
 """
 from __future__ import annotations
 
 import struct
+import zlib
 from itertools import chain
 from typing import Any
 
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
-from mcap.writer import Writer
+from mcap.records import ChunkIndex, MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
+
+try:
+    import zstandard
+except ImportError:  # pragma: no cover - zstandard is a dependency; without it mcap refuses ZSTD too
+    zstandard = None
 
 _OPCODE_MESSAGE = 0x05
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish time
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
+_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, record length, start, end, uncompressed size, crc, name length
+ZSTD_LEVEL = 3  # mcap's (zstandard.compress's default): the same bytes as Writer
 
 
 class _PackedMessageIndex(MessageIndex):
@@ -36,8 +49,11 @@ class _PackedMessageIndex(MessageIndex):
 
 
 class FastWriter(Writer):
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, zstd_level: int = ZSTD_LEVEL, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        # one compressor for the file's life: zstandard.compress (what Writer calls per chunk) sets
+        # up a new context each time, ~10 % of the chunk's compression time at level 3
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level) if zstandard is not None else None
         cb = getattr(self, "_Writer__chunk_builder", None)
         self._stats = getattr(self, "_Writer__statistics", None)
         self._chunk_size = getattr(self, "_Writer__chunk_size", None)
@@ -47,7 +63,10 @@ class FastWriter(Writer):
             cb is not None and self._stats is not None and self._chunk_size is not None
             and self._finalize is not None and buffer is not None
             and hasattr(cb, "message_indices") and hasattr(cb, "num_messages")
+            and all(hasattr(self, f"_Writer__{a}") for a in _FINALIZE_STATE)
         )
+        if self.fast:
+            self._finalize = self._finalize_chunk
         self._cb = cb
 
     def add_message_fast(self, channel_id: int, log_time: int, data: bytes, sequence: int) -> None:
@@ -123,3 +142,57 @@ class FastWriter(Writer):
                 write, offset, indices = buf.write, buf.tell(), cb.message_indices
         st.message_count, st.message_start_time, st.message_end_time = s_count, s_start, s_end
         cb.num_messages, cb.message_start_time, cb.message_end_time = c_count, c_start, c_end
+
+    def _finalize_chunk(self) -> None:
+        """Writer's chunk finalisation (same records, same bytes) with the file's own compressor."""
+        cb = self._cb
+        if cb.num_messages == 0:
+            return
+        self._stats.chunk_count += 1
+        raw = cb.end()
+        compression = self._Writer__compression
+        if compression == CompressionType.ZSTD and self._zstd is not None:
+            name, data = b"zstd", self._zstd.compress(raw)
+        elif compression == CompressionType.NONE:
+            name, data = b"", raw
+        else:  # LZ4: exactly as Writer does it
+            import lz4.frame
+
+            name, data = b"lz4", lz4.frame.compress(raw)
+        crc = zlib.crc32(raw) if self._Writer__enable_crcs else 0
+        flush = self._Writer__flush
+        rb = self._Writer__record_builder
+        flush()
+        stream = self._Writer__stream
+        chunk_start = stream.tell()
+        length = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data)
+        rb.write(_CHUNK_HEAD.pack(Opcode.CHUNK, length, cb.message_start_time, cb.message_end_time, len(raw), crc, len(name)))
+        rb.write(name + struct.pack("<Q", len(data)))
+        rb.write(data)
+        index = ChunkIndex(
+            message_start_time=cb.message_start_time, message_end_time=cb.message_end_time,
+            chunk_start_offset=chunk_start, chunk_length=rb.count, message_index_offsets={},
+            message_index_length=0, compression=name.decode(), compressed_size=len(data), uncompressed_size=len(raw),
+        )
+        flush()
+        if self._Writer__index_types & IndexType.MESSAGE:
+            start = stream.tell()
+            offsets = index.message_index_offsets
+            for cid, message_index in cb.message_indices.items():
+                offsets[cid] = start + rb.count
+                message_index.write(rb)
+        index.message_index_length = rb.count
+        flush()
+        self._Writer__chunk_indices.append(index)
+        cb.reset()
+
+    # the Writer's own chunk finalisation: every path through Writer (flush, finish, add_message)
+    # now ends chunks the same way as add_messages_fast does
+    def _Writer__finalize_chunk(self) -> None:
+        if getattr(self, "fast", False):
+            self._finalize_chunk()
+        else:
+            Writer._Writer__finalize_chunk(self)  # type: ignore[attr-defined]
+
+
+_FINALIZE_STATE = ("compression", "enable_crcs", "flush", "record_builder", "stream", "index_types", "chunk_indices")

@@ -33,6 +33,9 @@ SCHEMA_ENCODING = "jsonschema"
 LIBRARY = "ffcomp-recorder"
 WRITE_BATCH = 256  # records per FastWriter.add_messages_fast call
 WRITE_SLICE = 64  # queued records that wake the writer before the next flush (see _run)
+# zstd level of the live log: level 1 compresses our chunks ~30 % faster than mcap's default 3 for
+# ~3 % larger files (measured on an SSL-load log: 116 against 158 µs per 44 KB chunk, ratio 3.28 against 3.38)
+ZSTD_LEVEL = 1
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -50,6 +53,7 @@ class McapRecorder:
         queue_size: int = 100_000,
         chunk_size: int = 64 * 1024,
         compression: str = "zstd",
+        zstd_level: int = ZSTD_LEVEL,
         retry_interval: float = 1.0,
         fsync: bool = False,
         file_prefix: str = "ffcomp",
@@ -66,6 +70,9 @@ class McapRecorder:
             self._compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         except KeyError:
             raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}") from None
+        if not 1 <= zstd_level <= 22:
+            raise ValueError(f"zstd_level must be 1..22, got {zstd_level!r}")
+        self.zstd_level = int(zstd_level)
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.flush_interval = float(flush_interval)
@@ -275,7 +282,7 @@ class McapRecorder:
             self._next_drop_report = time.monotonic() + 1.0  # at most one drop event per second
             self._report_drops()
 
-    def _write_one(self, kind: str, robot: str | None, message: dict[str, Any], log_time_ns: int) -> None:
+    def _write_one(self, kind: str, robot: str | None, message: Any, log_time_ns: int) -> None:
         try:
             # bytes: the wire payload itself (msgpack the codec already checked or produced)
             data = message if type(message) is bytes else self._encode(message)
@@ -322,7 +329,7 @@ class McapRecorder:
         path = self.directory / log_file_name(self.file_prefix, self.session, self._files)
         try:
             f = open(path, "wb")
-            w = FastWriter(f, chunk_size=self.chunk_size, compression=self._compression)
+            w = FastWriter(f, chunk_size=self.chunk_size, compression=self._compression, zstd_level=self.zstd_level)
             w.start(profile="", library=LIBRARY)
             w.add_metadata(
                 "ffcomp",
