@@ -20,7 +20,10 @@ import threading
 
 from schemas import codec, keys, zconf
 
-_ZERO_MODEL = {"samples": 0, "model_size": 0, "frozen": False}
+def _zero_reply(req: dict) -> bytes:
+    """A valid PredictReply with zero compensation (v_cmd = v_des), encoded as the server encodes."""
+    v = req["v_des"]
+    return codec.encode_predict_reply(req["seq"], req["t"], [0.0] * len(v), v, False, 0, 0, False)
 
 
 def make_handler():
@@ -31,10 +34,7 @@ def make_handler():
     def on_query(query) -> None:
         try:
             req = codec.decode_predict_request(query.payload.to_bytes() if query.payload is not None else None)
-            v = req["v_des"]
-            reply = {"v": codec.VERSION, "seq": req["seq"], "t": req["t"], "delta_v": [0.0] * len(v),
-                     "v_cmd": v, "compensating": False, "model": _ZERO_MODEL}
-            query.reply(query.key_expr, codec.encode(reply), encoding=encoding)
+            query.reply(query.key_expr, _zero_reply(req), encoding=encoding)
         except codec.MessageError as err:
             query.reply_err(codec.encode(codec.error_of(err)), encoding=encoding)
 
@@ -44,10 +44,7 @@ def make_handler():
             answers = []
             for robot, item in items.items():
                 try:
-                    req = codec.check_predict_request_item(robot, item)
-                    v = req["v_des"]
-                    answers.append((robot, codec.encode_predict_reply(req["seq"], req["t"], [0.0] * len(v), v, False,
-                                                                      0, 0, False)))
+                    answers.append((robot, _zero_reply(codec.check_predict_request_item(robot, item))))
                 except codec.MessageError as err:
                     answers.append((robot, codec.encode(codec.error_of(err))))
             query.reply(query.key_expr, codec.encode_predict_batch_reply(answers), encoding=encoding)

@@ -268,22 +268,8 @@ class RobotClient:
         self._prev_v: list[float] | None = None
         self._prev_t = 0.0
         self._closed = False
-        session = client.session
-        prefix = client.prefix
-        self._querier = session.declare_querier(
-            keys.predict_key(robot_id, prefix),
-            timeout=client.timeout,
-            express=client.express,
-            priority=zenoh.Priority.INTERACTIVE_HIGH,
-            congestion_control=zenoh.CongestionControl.DROP,
-        )
-        self._publisher = session.declare_publisher(
-            keys.observe_key(robot_id, prefix),
-            encoding=_ENC_MSGPACK,
-            express=client.observe_express,
-            priority=zenoh.Priority.DATA,
-            congestion_control=zenoh.CongestionControl.DROP,
-        )
+        self._querier = client._declare_querier(keys.predict_key(robot_id, client.prefix))
+        self._publisher = client._declare_publisher(keys.observe_key(robot_id, client.prefix))
 
     # ------------------------------------------------------------------ predict
     def predict(self, v_des: Sequence[float], a_des: Sequence[float] | None = None,
@@ -644,23 +630,29 @@ class CompensationClient:
             return 0
 
     def _batch_entities(self) -> tuple[Any, Any]:
-        """The batch querier and publisher, declared on first use (same QoS as the per-robot ones)."""
+        """The batch querier and publisher, declared on first use."""
         ents = self._batch
         if ents is None:
             with self._lock:
                 if self._closed:
                     raise ClientConfigError("client is closed")
                 if self._batch is None:
-                    self._batch = (
-                        self.session.declare_querier(
-                            keys.batch_predict_key(self.prefix), timeout=self.timeout, express=self.express,
-                            priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=zenoh.CongestionControl.DROP),
-                        self.session.declare_publisher(
-                            keys.batch_observe_key(self.prefix), encoding=_ENC_MSGPACK, express=self.observe_express,
-                            priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.DROP),
-                    )
+                    self._batch = (self._declare_querier(keys.batch_predict_key(self.prefix)),
+                                   self._declare_publisher(keys.batch_observe_key(self.prefix)))
                 ents = self._batch
         return ents
+
+    def _declare_querier(self, key: str) -> Any:
+        """A predict querier: the QoS of every predict, per robot or batched."""
+        return self.session.declare_querier(key, timeout=self.timeout, express=self.express,
+                                            priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                            congestion_control=zenoh.CongestionControl.DROP)
+
+    def _declare_publisher(self, key: str) -> Any:
+        """An observe publisher: the QoS of every observe, per robot or batched."""
+        return self.session.declare_publisher(key, encoding=_ENC_MSGPACK, express=self.observe_express,
+                                              priority=zenoh.Priority.DATA,
+                                              congestion_control=zenoh.CongestionControl.DROP)
 
     @property
     def robots(self) -> list[str]:

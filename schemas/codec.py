@@ -284,31 +284,29 @@ def _item_error(err: MessageError, robot: str, msg: Any) -> MessageError:
     return MessageError(err.code, f"robot {robot}: {err.message}", field=field, seq=_seq_of(msg))
 
 
-def check_predict_request_item(robot: str, item: Any) -> PredictRequest:
-    """One robot's item of a PredictBatchRequest, checked as a PredictRequest (MessageError names the robot)."""
+def _checked_item(check: Any, robot: str, item: Any) -> Any:
+    """``item`` checked as its own message by ``check`` (a MessageError then names the robot)."""
     try:
-        _check_predict_request(item)
+        check(item)
     except MessageError as err:
         raise _item_error(err, robot, item) from None
     return _int_seq(item)
+
+
+def check_predict_request_item(robot: str, item: Any) -> PredictRequest:
+    """One robot's item of a PredictBatchRequest, checked as a PredictRequest."""
+    return _checked_item(_check_predict_request, robot, item)
 
 
 def check_observe_item(robot: str, item: Any) -> Observe:
-    try:
-        _check_observe(item)
-    except MessageError as err:
-        raise _item_error(err, robot, item) from None
-    return _int_seq(item)
+    """One robot's item of an ObserveBatch, checked as an Observe."""
+    return _checked_item(_check_observe, robot, item)
 
 
 def check_reply_item(robot: str, item: Any) -> tuple[bool, dict[str, Any]]:
     """One robot's item of a PredictBatchReply: (True, PredictReply) or (False, ErrorReply)."""
     kind = "error_reply" if type(item) is dict and "code" in item else "predict_reply"
-    try:
-        validate(kind, item)
-    except MessageError as err:
-        raise _item_error(err, robot, item) from None
-    return kind == "predict_reply", _int_seq(item)
+    return kind == "predict_reply", _checked_item(VALIDATORS[kind], robot, item)
 
 
 def _packer() -> Any:

@@ -168,7 +168,7 @@ class Compensator:
         s = self.settings
         v_des = state[: s.n_axes]
         # any() on the list: ndarray.any() costs ~5 us of Python-level overhead on the hot path
-        if self.learner_samples < s.min_samples or (s.zero_if_v_des_zero and not any(v_des.tolist())):
+        if not self.trained or (s.zero_if_v_des_zero and not any(v_des.tolist())):
             return Prediction(self._zeros.copy(), v_des.copy(), state, False)
         dv = self.learner.predict(state / self._in_bounds) * self._out_bounds
         if not math.isfinite(sum(dv.tolist())):
@@ -189,7 +189,7 @@ class Compensator:
         s = self.settings
         n = s.n_axes
         v_des = state.tolist()[:n]
-        if self._stats.n_learned < s.min_samples or (s.zero_if_v_des_zero and not any(v_des)):
+        if not self.trained or (s.zero_if_v_des_zero and not any(v_des)):
             return [0.0] * n, v_des, False
         bounds = self._out_list
         dv = [y * b for y, b in zip(self.learner.predict(state / self._in_bounds).tolist(), bounds)]
@@ -235,6 +235,16 @@ class Compensator:
     def learner_samples(self) -> int:
         return self._stats.n_learned
 
+    @property
+    def trained(self) -> bool:
+        """The learner has seen min_samples: predictions are applied from now on."""
+        return self._stats.n_learned >= self.settings.min_samples
+
+    @property
+    def error_rms(self) -> list[float]:
+        """RMS of the recent velocity errors ε, per axis."""
+        return np.sqrt(self._stats.err_ms).tolist()
+
     def freeze(self) -> None:
         self.frozen = True
 
@@ -252,10 +262,10 @@ class Compensator:
             "learner": self.learner.summary(),
             "samples": st.n_learned,
             "frozen": self.frozen,
-            "compensating": st.n_learned >= self.settings.min_samples,
+            "compensating": self.trained,
             "frozen_skipped": st.n_frozen_skipped,
             "nonfinite_predictions": st.n_nonfinite,
-            "error_rms": np.sqrt(st.err_ms).tolist(),
+            "error_rms": self.error_rms,
         }
 
     def get_state(self) -> dict[str, Any]:

@@ -105,7 +105,7 @@ class RobotSlot:
         self._version = 0
         self._model_size = 0
         self._learner_summary: dict[str, Any] = {}
-        self._size_time = -1e9
+        self._summary_time = -1e9
         self.published: PublishedModel = self._snapshot()
 
     # ------------------------------------------------------------------ predict side (any thread)
@@ -124,9 +124,9 @@ class RobotSlot:
         # summary records is refreshed at most every SUMMARY_REFRESH s, and always while the model
         # is small (when it changes fastest): every 0.5 s at 11 robots, it cost several ms of
         # interpreter time per second, taken in bursts that predict had to wait behind.
-        if now - self._size_time >= SUMMARY_REFRESH or self._model_size < 8 or comp.learner_samples < 2:
+        if now - self._summary_time >= SUMMARY_REFRESH or self._model_size < 8 or comp.learner_samples < 2:
             self._learner_summary = comp.learner.summary()  # kept (never mutated) for summary_message
-            self._size_time = now
+            self._summary_time = now
         self._version += 1
         return PublishedModel(comp=comp, n=self.n, updates=comp.learner_samples, model_size=self._model_size,
                               frozen=comp.frozen, taken_ns=time.time_ns(), version=self._version,
@@ -146,14 +146,13 @@ class RobotSlot:
 
         The learner part is the one kept at publication (at most SUMMARY_REFRESH old): a fresh
         Learner.summary() costs ~0.5 ms for LWPR, which made these records a third of what
-        recording cost the server. The rest is what Compensator.summary() reports, read directly."""
+        recording cost the server. The rest is read from the compensator directly."""
         pub = self.published
         comp = pub.comp
         return {
             "v": 1, "robot": self.robot, "samples": pub.n, "updates": pub.updates,
             "model_size": pub.model_size, "frozen": pub.frozen,
-            "compensating": pub.updates >= comp.settings.min_samples,
-            "error_rms": np.sqrt(comp._stats.err_ms).tolist(),  # noqa: SLF001 - as Compensator.summary()
+            "compensating": comp.trained, "error_rms": comp.error_rms,
             "counters": self.counters.as_dict(), "learner_summary": _jsonable(pub.learner_summary),
         }
 

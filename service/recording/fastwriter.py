@@ -34,7 +34,7 @@ _OPCODE_MESSAGE = 0x05
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish time
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, record length, start, end, uncompressed size, crc, name length
-ZSTD_LEVEL = 3  # mcap's (zstandard.compress's default): the same bytes as Writer
+MCAP_ZSTD_LEVEL = 3  # mcap's (zstandard.compress's default): the same bytes as Writer
 
 
 class _PackedMessageIndex(MessageIndex):
@@ -49,7 +49,7 @@ class _PackedMessageIndex(MessageIndex):
 
 
 class FastWriter(Writer):
-    def __init__(self, *args: Any, zstd_level: int = ZSTD_LEVEL, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, zstd_level: int = MCAP_ZSTD_LEVEL, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         # one compressor for the file's life: zstandard.compress (what Writer calls per chunk) sets
         # up a new context each time, ~10 % of the chunk's compression time at level 3
