@@ -566,18 +566,22 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
         label = {(name, batch): name + ("_batch" if batch else "") for name in variants for batch in modes}
         runs: dict[str, list[dict[str, Any]]] = {v: [] for v in label.values()}
         rtts: dict[str, list[float]] = {v: [] for v in label.values()}
-        for _ in range(segments):
+        for segment in range(segments):
+            # ABBA: every other segment runs the variants in reverse order, so that a machine that
+            # speeds up or slows down during a segment pair favours neither
+            order = list(variants) if segment % 2 == 0 else list(variants)[::-1]
             for batch in modes:
-                for name in variants:
+                for name in order:
                     key = label[name, batch]
                     runs[key].append(fleet_load(clients[name], servers[name].pid, n_robots, hz, seconds / segments,
                                                 case=f"ab:{key}", rtts_out=rtts[key], batch=batch))
         out: dict[str, Any] = {"robots": n_robots, "hz": hz, "seconds_each": seconds, "segments": segments,
-                               "variants": {name: list(args) for name, args in variants.items()}}
+                               "order": "ABBA", "variants": {name: list(args) for name, args in variants.items()}}
         for name, entries in runs.items():
             msgs = sum(e["predicts"] + e["observes"] for e in entries)
             cpu_us = sum(e["server_cpu_us_per_msg"] * (e["predicts"] + e["observes"]) for e in entries)
             out[name] = {"server_cpu_us_per_msg": round(cpu_us / max(1, msgs), 1),
+                         "segments_cpu_us_per_msg": [e["server_cpu_us_per_msg"] for e in entries],
                          "timeouts": sum(e["timeouts"] for e in entries),
                          **percentiles_us(rtts[name]),
                          "learned": sum(e["learned"] for e in entries),
@@ -605,6 +609,9 @@ def recording_overhead(servers: dict[str, Service], seconds: float, segments: in
         frac = round(rec / base - 1.0, 4) if base > 0 else None
         ab["overhead_fraction" + suffix] = frac
         ab["met" + suffix] = frac is not None and frac <= RECORDING_TARGET
+        # the same ratio per segment pair: how much the machine's noise moves it
+        pairs = zip(ab["record" + suffix]["segments_cpu_us_per_msg"], ab["no_record" + suffix]["segments_cpu_us_per_msg"])
+        ab["overhead_fraction_segments" + suffix] = [round(r / b - 1.0, 4) for r, b in pairs if b > 0]
     return ab
 
 
@@ -667,7 +674,8 @@ def print_report(res: dict[str, Any]) -> None:
                   f"{ro['record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg recording vs "
                   f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg --no-record: "
                   f"{100 * ro['overhead_fraction' + suffix]:+.1f} % (target <= {100 * ro['target_max_fraction']:.0f} %: "
-                  f"{'met' if ro['met' + suffix] else 'MISSED'})")
+                  f"{'met' if ro['met' + suffix] else 'MISSED'}); per segment pair "
+                  f"{' '.join(f'{100 * x:+.0f}' for x in ro['overhead_fraction_segments' + suffix])} %")
     for key, label in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per robot")):
         best = res.get(key)
         if best:

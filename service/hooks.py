@@ -20,6 +20,12 @@ class Recorder(Protocol):
         ``message`` may be the msgpack bytes of the wire payload (predict request/reply, observe,
         and the batch messages, which are recorded once, as they were, with robot None)."""
 
+    # Optional, for fewer calls on the server's busy threads (McapRecorder has both):
+    # record_pair((kind, kind2), robot, request, reply, log_time_ns), a request and its reply;
+    # record_samples([(robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned),
+    # ...], log_time_ns), "sample" records as values. A Recorder without them gets record() calls
+    # (each sample as records.sample_record(...)).
+
     def stats(self) -> dict[str, Any]:
         """{written, dropped, write_errors, files, current_file, ...}"""
 

@@ -58,6 +58,8 @@ class Server:
         self.server_id = keys.check_server_id(server_id or default_server_id())
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
+        # a request and its reply in one call where the recorder offers it (McapRecorder does)
+        self._record_pair = getattr(self.recorder, "record_pair", None) or self._record_pair_each
         self.snapshot_hook = snapshot_hook
         self.on_stop: list[Callable[["Server"], None]] = []  # run after learning stops, before close
         self.on_robot_created: list[Callable[[RobotSlot], None]] = []  # on first contact (handler thread)
@@ -208,11 +210,10 @@ class Server:
         # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
         self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
 
-    def _record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes) -> None:
-        # the wire bytes as they were: the recorder need not encode them again (issue 5)
-        now = time.time_ns()
-        self.recorder.record(kinds[0], robot, request, now)
-        self.recorder.record(kinds[1], robot, reply, now)
+    def _record_pair_each(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
+                          log_time_ns: int) -> None:
+        self.recorder.record(kinds[0], robot, request, log_time_ns)
+        self.recorder.record(kinds[1], robot, reply, log_time_ns)
 
     def _on_predict(self, query: Any) -> None:
         t0 = time.perf_counter_ns()
@@ -228,7 +229,8 @@ class Server:
             query.reply(key, reply, encoding=ENC_MSGPACK)
             self._remember(slot, req, state, delta_v)
             if self._recording:
-                self._record_pair(("predict_request", "predict_reply"), robot, raw, reply)
+                # the wire bytes as they were: the recorder need not encode them again
+                self._record_pair(("predict_request", "predict_reply"), robot, raw, reply, time.time_ns())
         except MessageError as err:
             self._reply_err(query, self._refused(robot, err), ENC_MSGPACK)
         except Exception as exc:
@@ -266,7 +268,7 @@ class Server:
             for slot, req, state, delta_v in done:
                 self._remember(slot, req, state, delta_v)
             if self._recording:  # the batch as it was on the wire, once (its items name the robots)
-                self._record_pair(("predict_batch_request", "predict_batch_reply"), None, raw, reply)
+                self._record_pair(("predict_batch_request", "predict_batch_reply"), None, raw, reply, time.time_ns())
         except MessageError as err:  # the envelope itself is malformed: nothing was predicted
             self._reply_err(query, self._refused(None, err), ENC_MSGPACK)
         except Exception as exc:

@@ -26,6 +26,7 @@ from typing import Any, Callable
 import numpy as np
 
 from service.hooks import NullRecorder, Recorder
+from service.recording.records import sample_record
 from service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
@@ -49,6 +50,10 @@ class LearningWorker:
         self.summary_interval = summary_interval
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
+        # the MCAP recorder takes the samples' values as they are, a batch per call (framed in bulk
+        # later); any other Recorder gets each "sample" record as a dict through record()
+        self._record_samples = getattr(self.recorder, "record_samples", None) or self._samples_as_records
+        self._learned: list[tuple] = []  # this batch's samples, recorded when it ends
         self._slots = slots
         self._queue: deque[tuple[RobotSlot, Any]] = deque()
         self._control: deque[ControlOp] = deque()
@@ -193,6 +198,16 @@ class LearningWorker:
             # Yield the GIL between items: a predict waiting for it gets it now instead of
             # after the interpreter's switch interval (the numba kernels hold the GIL).
             time.sleep(0)
+        if self._learned:
+            # one call per batch: on this thread, busy with the learners' kernels in between, a
+            # call per sample cost several µs each (measured at 11 robots x 100 Hz)
+            samples, self._learned = self._learned, []
+            try:
+                self._record_samples(samples, time.time_ns())
+            except Exception as exc:  # a recorder bug must not stop learning
+                self.internal_errors += 1
+                self.last_error = f"recording samples: {type(exc).__name__}: {exc}"
+                log.exception("recording %d samples failed", len(samples))
         return touched
 
     def _learn(self, slot: RobotSlot, obs: dict[str, Any]) -> bool:
@@ -211,13 +226,16 @@ class LearningWorker:
         slot.n += 1
         slot.counters.paired += 1
         slot.dirty = True
-        if self._recording:
-            self.recorder.record("sample", slot.robot, {
-                "v": 1, "n": slot.n, "t_cmd": cmd.t, "t_meas": obs["t"], "seq": cmd.seq,
-                "state": cmd.state.tolist(), "delta_v": delta_v.tolist(), "v_meas": v_meas.tolist(),
-                "label": res.label.tolist(), "error": res.error.tolist(), "learned": res.learned,
-            }, time.time_ns())
+        if self._recording:  # the arrays are fresh per sample: the recorder may keep them as they are
+            self._learned.append((slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v, v_meas,
+                                  res.label, res.error, res.learned))
         return True
+
+    def _samples_as_records(self, samples: list[tuple], log_time_ns: int) -> None:
+        for robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned in samples:
+            self.recorder.record("sample", robot, sample_record(
+                n, t_cmd=t_cmd, t_meas=t_meas, seq=seq, state=state, delta_v=delta_v, v_meas=v_meas, label=label,
+                error=error, learned=learned), log_time_ns)
 
     def _apply(self, c: ControlOp) -> None:
         try:

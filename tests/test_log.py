@@ -12,7 +12,8 @@ from test_recorder_support import LiveSim
 
 
 def _log(tmp_path, steps=60):
-    rec = McapRecorder(tmp_path / "log", flush_interval=0.02)
+    # small chunks: a file of several chunks however fast the machine writes it (cut in half below)
+    rec = McapRecorder(tmp_path / "log", flush_interval=0.02, chunk_size=4096)
     sim = LiveSim(rec)
     sim.add("r1")
     sim.add("r2")

@@ -191,90 +191,138 @@ def test_failing_disk_drops_and_counts_without_blocking(tmp_path):
 
 
 
-def test_fast_writer_writes_the_same_bytes_as_mcap():
-    """FastWriter.add_message_fast must produce exactly Writer.add_message's file (chunks rolling
-    over, several channels, out-of-order log times), so every MCAP reader reads it."""
+def _frame_chunks(msgs, chunk_bytes):
+    """(records, channel ids, log times, offsets) chunks of (channel id, log time, data, sequence)
+    messages, framed as the recorder frames them."""
+    from service.recording.mcapfile import MESSAGE_FIXED, MESSAGE_HEAD
+
+    chunks, buf, cids, times, offsets = [], bytearray(), [], [], []
+    for cid, t, data, seq in msgs:
+        cids.append(cid)
+        times.append(t)
+        offsets.append(len(buf))
+        buf += MESSAGE_HEAD.pack(0x05, MESSAGE_FIXED + len(data), cid, seq, t, t) + data
+        if len(buf) >= chunk_bytes:
+            chunks.append((bytes(buf), cids, times, offsets))
+            buf, cids, times, offsets = bytearray(), [], [], []
+    if buf:
+        chunks.append((bytes(buf), cids, times, offsets))
+    return chunks
+
+
+def _check_message_indexes(raw):
+    """Every message index entry of every chunk points at a message record of its channel with
+    its log time, and the entries cover every message of the chunk (what seeking readers use)."""
+    import io
+    import zstandard
+
+    summary = make_reader(io.BytesIO(raw)).get_summary()
+    total = 0
+    for ci in summary.chunk_indexes:
+        body = raw[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
+        start, end, size, _crc, clen = struct.unpack_from("<QQQII", body, 0)
+        (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
+        data = body[40 + clen: 40 + clen + dlen]
+        records = zstandard.decompress(data, size) if ci.compression == "zstd" else data
+        assert (start, end, len(records)) == (ci.message_start_time, ci.message_end_time, ci.uncompressed_size)
+        entries = 0
+        for cid, at in ci.message_index_offsets.items():
+            op, _length, icid, n = struct.unpack_from("<BQHI", raw, at)
+            assert (op, icid) == (0x07, cid)
+            pairs = struct.unpack_from(f"<{n // 8}Q", raw, at + 15)
+            for t, off in zip(pairs[::2], pairs[1::2]):
+                mop, _mlen, mcid, _seq, mt = struct.unpack_from("<BQHIQ", records, off)
+                assert (mop, mcid, mt) == (0x05, cid, t)
+                entries += 1
+        count = 0
+        pos = 0
+        while pos < len(records):
+            op, length = struct.unpack_from("<BQ", records, pos)
+            count += op == 0x05
+            pos += 9 + length
+        assert entries == count
+        total += count
+    assert total == summary.statistics.message_count
+
+
+@pytest.mark.parametrize("compression, level", [("zstd", 1), ("zstd", 3), ("none", 3)])
+def test_chunk_file_reads_back_as_mcaps_writer_file(compression, level):
+    """McapChunkFile (the recorder's file writer) against mcap's own Writer on the same messages
+    (three channels, out-of-order log times, chunks rolling over at 8 KB): mcap's readers read the same
+    messages, channels, schemas, metadata and statistics from both, the CRCs check, and every
+    message index entry points at its message."""
     import io
     import random
 
-    from mcap.writer import Writer
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
 
-    from service.recording.fastwriter import FastWriter
+    from service.recording.mcapfile import McapChunkFile
 
     rnd = random.Random(3)
-    msgs = [(rnd.randint(1, 3), 10_000 + i * 7 - rnd.randint(0, 50), rnd.randbytes(rnd.randint(0, 300)), i)
+    msgs = [(rnd.randint(1, 3), 10_000 + i * 7 - rnd.randint(0, 50), rnd.randbytes(rnd.randint(0, 300)), i + 1)
             for i in range(3000)]
+    schema = b'{"type": "object"}'
 
-    def write(cls, fast):
-        buf = io.BytesIO()
-        w = cls(buf, chunk_size=8 * 1024)
-        w.start(profile="", library="x")
-        for topic in ("/a", "/b", "/c"):
-            w.register_channel(topic, "msgpack", 0)
-        batch = []
-        for cid, t, data, seq in msgs:
-            if fast == "batch":  # add_messages_fast, in batches of varying size
-                batch.append((cid, t, data, seq))
-                if seq % 37 == 0 or seq % 500 == 0:
-                    w.add_messages_fast(batch)
-                    batch = []
-            elif fast:
-                w.add_message_fast(cid, t, data, seq)
-            else:
-                w.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
-            if seq % 500 == 0:
-                w.flush()
-        if batch:
-            w.add_messages_fast(batch)
-        w.finish()
-        return buf.getvalue()
+    ref = io.BytesIO()
+    w = Writer(ref, chunk_size=8 * 1024, compression=CompressionType.ZSTD)
+    w.start(profile="", library="x")
+    w.add_metadata("m", {"a": "1"})
+    sid = w.register_schema("s", "jsonschema", schema)
+    for topic in ("/a", "/b", "/c"):
+        w.register_channel(topic, "msgpack", sid, {"kind": topic})
+    for cid, t, data, seq in msgs:
+        w.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
+    w.finish()
 
-    fast = FastWriter(io.BytesIO())
-    assert fast.fast, "mcap's Writer internals changed: FastWriter fell back to add_message"
-    reference = write(Writer, False)
-    assert write(FastWriter, True) == reference
-    assert write(FastWriter, "batch") == reference
-
-
-def test_fast_writer_at_another_zstd_level_keeps_every_message(tmp_path):
-    """The live log uses zstd level 1 (cheaper chunks): a different compressed stream, the same
-    records; mcap's own reader reads it back message for message, and bad levels are refused."""
-    import io
-    import random
-
-    from mcap.writer import Writer
-
-    from service.recording.fastwriter import FastWriter
-
-    rnd = random.Random(5)
-    msgs = [(rnd.randint(1, 3), 50_000 + 3 * i, rnd.randbytes(rnd.randint(0, 400)), i) for i in range(2000)]
-
-    def write(w):
-        w.start(profile="", library="x")
-        for topic in ("/a", "/b", "/c"):
-            w.register_channel(topic, "msgpack", 0)
-        for k in range(0, len(msgs), 50):
-            if isinstance(w, FastWriter):
-                w.add_messages_fast(msgs[k:k + 50])
-            else:
-                for cid, t, data, seq in msgs[k:k + 50]:
-                    w.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
-            if k % 300 == 0:
-                w.flush()
-        w.finish()
+    ours = io.BytesIO()
+    f = McapChunkFile(ours, compression=compression, zstd_level=level, library="x")
+    f.add_metadata("m", {"a": "1"})
+    f.add_schema(1, "s", "jsonschema", schema)
+    for cid, topic in enumerate(("/a", "/b", "/c"), 1):
+        f.add_channel(cid, topic, "msgpack", 1, {"kind": topic})
+    for records, cids, times, offsets in _frame_chunks(msgs, 8 * 1024):
+        f.add_chunk(records, cids, times, offsets)
+    f.finish()
+    assert f.size == len(ours.getvalue())
 
     def read(raw):
         r = make_reader(io.BytesIO(raw))
-        assert {c.compression for c in r.get_summary().chunk_indexes} == {"zstd"}
-        return [(ch.id, m.log_time, m.data, m.sequence) for _, ch, m in r.iter_messages(log_time_order=False)]
+        s = r.get_summary()
+        got = [(ch.topic, m.log_time, m.publish_time, m.data, m.sequence)
+               for _, ch, m in r.iter_messages(log_time_order=False)]
+        meta = [(m.name, m.metadata) for m in r.iter_metadata()]
+        st = s.statistics
+        return (got, meta, {c.id: (c.topic, c.schema_id, c.metadata) for c in s.channels.values()},
+                {k: (v.name, v.data) for k, v in s.schemas.items()},
+                (st.message_count, dict(st.channel_message_counts), st.message_start_time, st.message_end_time,
+                 st.channel_count, st.schema_count, st.metadata_count))
 
-    ref_buf, fast_buf = io.BytesIO(), io.BytesIO()
-    write(Writer(ref_buf, chunk_size=8 * 1024))
-    write(FastWriter(fast_buf, chunk_size=8 * 1024, zstd_level=1))
-    assert fast_buf.getvalue() != ref_buf.getvalue()  # level 1 really is another stream
-    assert read(fast_buf.getvalue()) == read(ref_buf.getvalue()) == msgs
+    raw = ours.getvalue()
+    assert read(raw) == read(ref.getvalue())
+    assert [m[3] for m in read(raw)[0]] == [d for _, _, d, _ in msgs]
+    assert {c.compression for c in make_reader(io.BytesIO(raw)).get_summary().chunk_indexes} == \
+        {"" if compression == "none" else "zstd"}
+    assert sum(1 for r in StreamReader(io.BytesIO(raw), validate_crcs=True).records) > 3000
+    _check_message_indexes(raw)
+
+
+def test_chunk_file_refuses_what_it_cannot_write(tmp_path):
+    import io
+
+    from service.recording.mcapfile import McapChunkFile
+
+    with pytest.raises(ValueError, match="compression"):
+        McapChunkFile(io.BytesIO(), compression="brotli")
+    f = McapChunkFile(io.BytesIO())
+    with pytest.raises(ValueError, match="schema 4"):
+        f.add_channel(1, "/a", "msgpack", 4, {})
+    with pytest.raises(ValueError, match="not declared"):
+        f.add_chunk(b"x" * 31, [9], [0], [0])
     with pytest.raises(ValueError, match="zstd_level"):
         McapRecorder(tmp_path / "bad", zstd_level=0)
+    with pytest.raises(ValueError, match="compression"):
+        McapRecorder(tmp_path / "bad", compression="brotli")
 
 
 def test_wire_bytes_are_recorded_as_they_are(tmp_path):

@@ -263,6 +263,8 @@ class _ReportingRecorder:
     def __init__(self, inner: McapRecorder, persistence: Persistence) -> None:
         self.inner = inner
         self.record = inner.record
+        self.record_pair = inner.record_pair
+        self.record_samples = inner.record_samples
         self.position = inner.position
         self.drain = inner.drain
         self._persistence = persistence

@@ -1,16 +1,29 @@
 """The MCAP recorder: everything the server sees and does, on disk, without ever blocking it.
 
-``record()`` only appends to a bounded in-memory queue (a few hundred ns, no lock, no I/O). One
-writer thread drains it: encodes each message with the schemas codec (msgpack), adds it to the
-current MCAP file (one channel per robot and kind, a ``jsonschema`` schema per kind, zstd chunks),
-and every ``flush_interval`` closes the open chunk and hands it to the OS, so a crashed process
-loses at most the last interval. Files rotate by size and age.
+The producers (the server's threads) only queue what they record: ``record()`` appends the
+message, its channel and its time to a deque (no lock, no encoding, no I/O); ``record_pair()`` does it once
+for a request and its reply; ``record_samples()`` queues learning samples' values as they are.
+One writer thread takes what is queued in slices and frames each slice in bulk (framing.py):
+dict messages are encoded with the schemas codec (msgpack), wire payloads are taken as they are,
+samples are encoded column by column. It keeps the open chunk in memory; a full chunk, and every
+``flush_interval`` the open one, is compressed (zstd, outside the GIL) and written with its
+message indexes to the current MCAP file (one channel per robot and kind, a ``jsonschema`` schema
+per kind), and the file is flushed, so a crashed process loses at most the last interval. Files
+rotate by size and age.
 
-When the queue is full (disk too slow) or a write fails (disk full, I/O error), messages are
-dropped and counted, never waited for; the first drop of a streak is reported through
-``on_event`` and, once writing works again, as a ``drop`` event in the log itself. After a write
-error the broken file is abandoned (its complete chunks stay readable) and a new file is tried
-every ``retry_interval``.
+Why this split: the server's threads are busy with the network and the learners' kernels in
+between, and there every Python operation costs several times what it costs in a hot loop. Built,
+encoded and framed where it was learned, a sample cost the learning thread ~20 µs of CPU (measured
+in the server at 11 robots x 100 Hz); queued as values and framed in bulk on the writer thread, the
+whole recording costs the server about half what taking every record off a queue and encoding and
+framing it one at a time on the writer thread did (``ffcomp bench service``, ``recording_overhead``).
+
+When more than ``queue_size`` records wait (disk too slow) or a write fails (disk full, I/O
+error), messages are dropped and counted, never waited for; the first drop of a streak is reported
+through ``on_event`` and, once writing works again, as a ``drop`` event in the log itself. After a
+write error the broken file is abandoned (its complete chunks stay readable) and a new file is
+tried every ``retry_interval``. Sequence numbers count per channel for the recorder's life, so a
+reader sees the hole a lost chunk leaves.
 """
 from __future__ import annotations
 
@@ -22,22 +35,59 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable
 
-from mcap.writer import CompressionType
+import numpy as np
 
 from service.recording import codec_bridge
-from service.recording.fastwriter import FastWriter
+from service.recording.framing import frame_samples
 from service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
+from service.recording.mcapfile import COMPRESSIONS, MESSAGE_FIXED, MESSAGE_HEAD, McapChunkFile
+from service.recording.records import sample_record
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 LIBRARY = "ffcomp-recorder"
-WRITE_BATCH = 256  # records per FastWriter.add_messages_fast call
-WRITE_SLICE = 64  # queued records that wake the writer before the next flush (see _run)
 # zstd level of the live log: level 1 compresses our chunks ~30 % faster than mcap's default 3 for
 # ~3 % larger files (measured on an SSL-load log: 116 against 158 µs per 44 KB chunk, ratio 3.28 against 3.38)
 ZSTD_LEVEL = 1
+SLICE = 64  # records framed per step of the writer, which yields the GIL between steps (p99 of predict)
+WAKE_AT = 256  # queued records that wake the writer before the next flush (bounds its GIL bursts)
 
 EventSink = Callable[[dict[str, Any]], None]
+
+
+class _Channel:
+    """A (kind, robot) stream: its channel id for the recorder's life and its last sequence."""
+
+    __slots__ = ("id", "kind", "robot", "seq")
+
+    def __init__(self, cid: int, kind: str, robot: str | None) -> None:
+        self.id, self.kind, self.robot, self.seq = cid, kind, robot, 0
+
+
+class _Chunk:
+    """The open chunk: framed records (blobs), and per record its channel, log time and offset."""
+
+    __slots__ = ("parts", "size", "cids", "times", "offsets", "count")
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+        self.size = 0
+        self.cids: list[np.ndarray] = []
+        self.times: list[np.ndarray] = []
+        self.offsets: list[np.ndarray] = []
+        self.count = 0
+
+    def add(self, records: bytes, cids: np.ndarray, times: np.ndarray, offsets: np.ndarray) -> None:
+        self.parts.append(records)
+        self.cids.append(cids)
+        self.times.append(times)
+        self.offsets.append(offsets + np.uint64(self.size))
+        self.size += len(records)
+        self.count += len(cids)
+
+    def index_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(channel ids, log times, offsets) of every record added, for McapChunkFile.add_chunk."""
+        return np.concatenate(self.cids), np.concatenate(self.times), np.concatenate(self.offsets)
 
 
 class McapRecorder:
@@ -64,14 +114,15 @@ class McapRecorder:
             raise ValueError(f"flush_interval must be > 0 s, got {flush_interval!r}")
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size!r}")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1 byte, got {chunk_size!r}")
         if rotate_bytes < 1 or not rotate_seconds > 0:
             raise ValueError(f"rotate_bytes and rotate_seconds must be > 0, got {rotate_bytes!r}, {rotate_seconds!r}")
-        try:
-            self._compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
-        except KeyError:
-            raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}") from None
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
         if not 1 <= zstd_level <= 22:
             raise ValueError(f"zstd_level must be 1..22, got {zstd_level!r}")
+        self.compression = compression
         self.zstd_level = int(zstd_level)
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -86,19 +137,29 @@ class McapRecorder:
         self.server_id = server_id
         self.session = uuid.uuid4().hex[:8]
         self._on_event = on_event
-        self._shapes = RECORD_SHAPES
 
-        # Producer side: deque.append/popleft are atomic under the GIL; the length check before the
-        # append can overshoot queue_size by at most the number of producer threads.
-        self._queue: deque[tuple[str, str | None, dict[str, Any], int]] = deque()
+        # Producer side: deque.append/popleft are atomic under the GIL; the length checks before
+        # the appends can overshoot queue_size by at most the number of producer threads.
+        self._queue: deque[tuple] = deque()  # (channel, message, t) or (channel, message, t, channel2, message2)
+        self._samples: deque[tuple] = deque()  # (channel id, t, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned)
+        # Channels: registered by the first producer that records one (under the lock), then read
+        # lock-free; a channel's sequence is the writer thread's alone.
+        self._lock = threading.Lock()
+        self._channels: dict[tuple[str, str | None], _Channel] = {}
+        self._by_id: list[_Channel] = []
+        self._schema_ids: dict[str, int] = {}
+        self._drop_lock = threading.Lock()
         self._dropped_queue_full = 0
-        self._dropping = False  # set by producers on the first drop, cleared by the writer
+        self._dropping = False  # set on the first drop of a streak, cleared when it is reported
+        self._closed = False
 
         # Writer-thread state (read by stats() without a lock: plain ints/strs, torn reads harmless).
+        self._chunk = _Chunk()
+        self._encode = codec_bridge.record_encoder()
         self._written = 0  # handed to the OS (file flushed)
         self._pending = 0  # added to the current file since its last successful flush
-        self._dropped_io = 0
         self._encode_errors = 0
+        self._dropped_io = 0
         self._write_errors = 0
         self._files = 0
         self._bytes_closed = 0  # bytes of files already closed
@@ -110,42 +171,71 @@ class McapRecorder:
         self._cpu_s = 0.0  # CPU time of the writer thread so far (what recording costs, besides record())
 
         self._file: Any = None
-        self._writer: FastWriter | None = None
-        self._encode = codec_bridge.record_encoder()  # used by the writer thread only
+        self._mcap: McapChunkFile | None = None
         self._opened_at = 0.0
-        self._channels: dict[tuple[str, str | None], list[int]] = {}
-        self._schemas: dict[str, int] = {}
         self._next_open_try = 0.0
 
         self._stop = threading.Event()
-        self._wake = threading.Event()  # drain() and close(): write and flush now
+        self._wake = threading.Event()  # WAKE_AT records queued, or drain()/close(): write now
         self._flush_now = False
         self._idle = threading.Event()
-        self._closed = False
         self._thread = threading.Thread(target=self._run, name="ffcomp-recorder", daemon=True)
         self._thread.start()
 
     # ------------------------------------------------------------------------------ producer API
     def record(self, kind: str, robot: str | None, message: dict[str, Any] | bytes, log_time_ns: int) -> None:
-        """Enqueue one message; never blocks. The recorder owns ``message`` from now on.
+        """Queue one message; never blocks. The recorder owns ``message`` from now on.
 
         ``message`` may also be the msgpack bytes of the message as they went over the wire
-        (the server passes the request and reply payloads it already has: no second encoding)."""
-        if (kind, robot is None) not in self._shapes:
-            raise ValueError(bad_record(kind, robot))
+        (the server passes the request and reply payloads it already has: no second encoding).
+        A bad kind/robot pair is a ValueError here; a message the codec cannot encode (or a log
+        time that is not a uint64) is counted and skipped by the writer."""
+        ch = self._channels.get((kind, robot))
+        if ch is None:
+            ch = self._channel(kind, robot)
         q = self._queue
         if len(q) >= self.queue_size or self._closed:
-            self._dropped_queue_full += 1
-            if not self._dropping:
-                self._dropping = True
-                self._emit({"event": "drop", "reason": "queue_full", "queue_size": self.queue_size})
+            self._drop()
             return
-        q.append((kind, robot, message, log_time_ns))
-        if len(q) % WRITE_SLICE == 0:
+        q.append((ch, message, log_time_ns))
+        if len(q) == WAKE_AT:
+            self._wake.set()
+
+    def record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
+                    log_time_ns: int) -> None:
+        """record(kinds[0], robot, request, t) and record(kinds[1], robot, reply, t) in one call."""
+        ch = self._channels.get((kinds[0], robot))
+        ch2 = self._channels.get((kinds[1], robot))
+        if ch is None or ch2 is None:
+            ch, ch2 = self._channel(kinds[0], robot), self._channel(kinds[1], robot)
+        q = self._queue
+        if len(q) >= self.queue_size or self._closed:
+            self._drop(2)
+            return
+        q.append((ch, request, log_time_ns, ch2, reply))
+        if len(q) == WAKE_AT:
+            self._wake.set()
+
+    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+        """record("sample", robot, sample_record(n, ...), log_time_ns) for each (robot, n, t_cmd,
+        t_meas, seq, state, delta_v, v_meas, label, error, learned) of ``samples``, from the values
+        as they are (framing.py encodes them in bulk). The arrays must not change afterwards (the
+        learning worker's are fresh per sample)."""
+        q = self._samples
+        if len(q) + len(samples) > self.queue_size or self._closed:
+            self._drop(len(samples))
+            return
+        channels = self._channels
+        for s in samples:
+            ch = channels.get(("sample", s[0]))
+            if ch is None:
+                ch = self._channel("sample", s[0])
+            q.append((ch.id, log_time_ns, *s[1:]))
+        if len(q) >= WAKE_AT:
             self._wake.set()
 
     def stats(self) -> dict[str, Any]:
-        size = self._current_size()
+        current = self._mcap  # one read: the writer thread may close it meanwhile
         return {
             "written": self._written,
             "dropped": self._dropped_queue_full + self._dropped_io + self._encode_errors,
@@ -155,8 +245,8 @@ class McapRecorder:
             "write_errors": self._write_errors,
             "files": self._files,
             "current_file": str(self._current) if self._current else None,
-            "bytes": self._bytes_closed + size,
-            "queued": len(self._queue),
+            "bytes": self._bytes_closed + (current.size if current is not None else 0),
+            "queued": len(self._queue) + len(self._samples) + self._chunk.count,
             "queue_size": self.queue_size,
             "flush_interval": self.flush_interval,
             "directory": str(self.directory),
@@ -169,17 +259,17 @@ class McapRecorder:
         return {"file": self._current.name if self._current else None, "log_time_ns": self._last_log_time_ns}
 
     def drain(self, timeout: float = 5.0) -> bool:
-        """Wait until everything queued so far is written and flushed (tests, snapshots, shutdown)."""
+        """Wait until everything recorded so far is written and flushed (tests, snapshots, shutdown)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             self._idle.clear()
             self._flush_now = True
             self._wake.set()
-            if not self._queue and self._pending == 0 and self._idle.wait(min(0.05, self.flush_interval)):
-                if not self._queue and self._pending == 0:
+            if self._empty() and self._idle.wait(min(0.05, self.flush_interval)):
+                if self._empty():
                     return True
             elif not self._thread.is_alive():
-                return not self._queue
+                return not self._queue and not self._samples
             else:
                 self._idle.wait(0.01)
         return False
@@ -199,6 +289,35 @@ class McapRecorder:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    # ------------------------------------------------------------------------------ producer side
+    def _channel(self, kind: str, robot: str | None) -> _Channel:
+        """The channel of (kind, robot), registered on first use; ValueError for a bad pair."""
+        if (kind, robot is None) not in RECORD_SHAPES:
+            raise ValueError(bad_record(kind, robot))
+        topic_for(kind, robot)  # a robot id the topic cannot hold is refused here, not in the writer
+        with self._lock:
+            ch = self._channels.get((kind, robot))
+            if ch is None:
+                if len(self._by_id) >= 0xFFFF:
+                    raise ValueError("too many recorder channels (MCAP channel ids are 16-bit)")
+                ch = _Channel(len(self._by_id) + 1, kind, robot)
+                self._by_id.append(ch)  # before the dict: whoever finds it there finds it here too
+                self._schema_ids.setdefault(kind, len(self._schema_ids) + 1)
+                self._channels[(kind, robot)] = ch
+            return ch
+
+    def _drop(self, n: int = 1) -> None:
+        with self._drop_lock:
+            self._dropped_queue_full += n
+            first = not self._dropping
+            self._dropping = True
+        self._wake.set()
+        if first:
+            self._emit({"event": "drop", "reason": "queue_full", "queue_size": self.queue_size})
+
+    def _empty(self) -> bool:
+        return not self._queue and not self._samples and self._chunk.count == 0 and self._pending == 0
+
     # ------------------------------------------------------------------------------ writer thread
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_interval
@@ -206,120 +325,162 @@ class McapRecorder:
         while True:
             self._cpu_s = time.thread_time() - cpu0
             stopping = self._stop.is_set()
-            self._write_queued()
+            self._frame_queued()
             now = time.monotonic()
             if now >= next_flush or stopping or self._flush_now:
                 self._flush_now = False
+                self._write_open_chunk()
                 self._flush()
-                next_flush = now + self.flush_interval
                 self._maybe_rotate()
-            if stopping and not self._queue:
-                self._report_drops()  # the last streak, so that the file's drop events add up
+                if stopping or (self._dropping and self._mcap is not None and now >= self._next_drop_report):
+                    self._next_drop_report = now + 1.0  # at most one drop event per second
+                    self._report_drops()
+                next_flush = now + self.flush_interval
+            if stopping and not self._queue and not self._samples:
                 break
-            if not self._queue:
+            if self._empty():
                 self._idle.set()
-            # Sleep until the next flush, or until record() says WRITE_SLICE records are waiting.
-            # Writing a whole interval at once held the GIL for ~1 ms bursts that predicts queued
-            # behind (11 x 100 Hz, batched: p99 1.9-2.1 ms against 1.2-1.4 ms unrecorded); slices
-            # of a few hundred µs do not (1.56-1.58 ms). The extra wake-ups cost at most a few % of
-            # server CPU in our A/B runs, within their noise. Either way what is not flushed is in
-            # memory: the crash exposure stays one flush interval.
+            # Sleep until the next flush, or until WAKE_AT records are queued.
             self._wake.wait(max(0.0, next_flush - time.monotonic()))
             self._wake.clear()
+        self._write_open_chunk()
         self._finish_file()
         self._idle.set()
 
-    def _write_queued(self) -> None:
-        q = self._queue
-        popleft = q.popleft
-        encode = self._encode
-        while q:
-            w = self._writer
-            if w is None:  # no file (first message, or after a write error): the slow path opens one
-                self._write_one(*popleft())
-                continue
-            # The hot loop: _write_one inlined, counters kept in locals, the messages handed to the
-            # writer in batches (one add_messages_fast call per batch: a third less CPU per record).
-            channels = self._channels
-            add = w.add_messages_fast
-            batch: list[tuple[int, int, bytes, int]] = []
-            n = 0
-            last = self._last_log_time_ns
+    def _frame_queued(self) -> None:
+        """Frame what was queued when called into the open chunk, SLICE records at a time (what
+        comes meanwhile waits for the next call: the flush comes first); write full chunks.
+
+        Records first, then samples: a robot's config event (a record) is queued before its first
+        sample, and so it stays before it in the file (replay builds the model from it)."""
+        steps = [(self._queue, self._frame_slice, len(self._queue)),  # both counts first: a sample that
+                 (self._samples, self._frame_sample_slice, len(self._samples))]  # comes later waits
+        for q, frame, left in steps:
+            while left > 0:
+                frame(q, min(left, SLICE))
+                left -= SLICE
+                if self._chunk.size >= self.chunk_size:
+                    self._write_open_chunk()
+                time.sleep(0)  # a predict waiting for the GIL gets it now, not after the switch interval
+
+    def _frame_slice(self, q: deque, n: int) -> None:
+        """The next ``n`` queued records into the open chunk: encoded if need be, framed with one
+        struct.pack each (faster than numpy below a few hundred records)."""
+        parts: list[bytes] = []
+        cids: list[int] = []
+        times: list[int] = []
+        offsets: list[int] = []
+        offset = 0
+        encode, head, popleft = self._encode, MESSAGE_HEAD.pack, q.popleft
+        for _ in range(n):
+            e = popleft()
+            t = e[2]
+            for ch, message in ((e[0], e[1]), (e[3], e[4])) if len(e) == 5 else ((e[0], e[1]),):
+                if type(message) is bytes:
+                    data = message
+                else:
+                    try:
+                        data = encode(message)
+                    except Exception as exc:  # a server bug: count it, go on
+                        self._encode_error(f"cannot encode {ch.kind} for {ch.robot}: {exc}")
+                        continue
+                seq = (ch.seq + 1) & 0xFFFFFFFF  # MCAP sequences are 32-bit
+                try:
+                    parts.append(head(0x05, MESSAGE_FIXED + len(data), ch.id, seq, t, t))
+                except Exception:  # struct.error, TypeError: a log time that is not a uint64
+                    self._encode_error(f"bad log time {t!r} for {ch.kind} of {ch.robot}")
+                    continue
+                ch.seq = seq
+                parts.append(data)
+                cids.append(ch.id)
+                times.append(t)
+                offsets.append(offset)
+                offset += 31 + len(data)
+        if parts:
+            self._chunk.add(b"".join(parts), np.array(cids, dtype=np.uint16), np.array(times, dtype=np.uint64),
+                            np.array(offsets, dtype=np.uint64))
+
+    def _frame_sample_slice(self, q: deque, n: int) -> None:
+        """The next ``n`` queued samples into the open chunk, framed in bulk."""
+        batch, seqs = [], []
+        by_id, popleft = self._by_id, q.popleft
+        for _ in range(n):
+            s = popleft()
+            ch = by_id[s[0] - 1]
+            ch.seq = seq = (ch.seq + 1) & 0xFFFFFFFF
+            batch.append(s)
+            seqs.append(seq)
+        try:
+            groups = frame_samples(batch, seqs)
+        except Exception:  # a value outside the fixed layout (not seen from the server): one by one
+            self._frame_samples_one_by_one(batch, seqs)
+            return
+        for group in groups:
+            self._chunk.add(*group)
+
+    def _frame_samples_one_by_one(self, batch: list[tuple], seqs: list[int]) -> None:
+        for s, seq in zip(batch, seqs):
+            cid, t, n, t_cmd, t_meas, wire_seq, state, delta_v, v_meas, label, error, learned = s
             try:
-                while q:
-                    kind, robot, message, t = popleft()
-                    if type(message) is bytes:
-                        data = message
-                    else:
-                        try:
-                            data = encode(message)
-                        except Exception as exc:  # a server bug: count it, go on
-                            self._encode_errors += 1
-                            self._last_error = f"cannot encode {kind} for {robot}: {exc}"
-                            continue
-                    n += 1
-                    ch = channels.get((kind, robot))  # [channel id, last sequence] in this file
-                    if ch is None:
-                        add(batch)  # a new channel's record goes into the chunk after what came before
-                        batch = []
-                        ch = self._register(kind, robot)
-                    ch[1] += 1
-                    batch.append((ch[0], t, data, ch[1]))
-                    if t > last:
-                        last = t
-                    if n % WRITE_BATCH == 0:
-                        add(batch)
-                        batch = []
-                add(batch)
-            except OSError as exc:
-                self._pending += n
-                self._last_log_time_ns = last
-                self._fail(exc)
+                data = self._encode(sample_record(n, t_cmd=t_cmd, t_meas=t_meas, seq=wire_seq, state=state,
+                                                  delta_v=delta_v, v_meas=v_meas, label=label, error=error,
+                                                  learned=learned))
+            except Exception as exc:
+                self._encode_error(f"cannot encode sample for {self._by_id[cid - 1].robot}: {exc}")
                 continue
-            self._pending += n
-            self._last_log_time_ns = last
-        if self._dropping and self._writer is not None and time.monotonic() >= self._next_drop_report:
-            self._next_drop_report = time.monotonic() + 1.0  # at most one drop event per second
-            self._report_drops()
+            self._add_one(self._by_id[cid - 1], data, t, seq)
 
-    def _write_one(self, kind: str, robot: str | None, message: Any, log_time_ns: int) -> None:
+    def _encode_error(self, why: str) -> None:
+        self._encode_errors += 1
+        self._last_error = why
+        self._dropping = True
+
+    def _add_one(self, ch: _Channel, data: bytes, t: int, seq: int) -> None:
         try:
-            # bytes: the wire payload itself (msgpack the codec already checked or produced)
-            data = message if type(message) is bytes else self._encode(message)
-        except Exception as exc:  # a message the codec cannot encode is a server bug: count it, go on
-            self._encode_errors += 1
-            self._last_error = f"cannot encode {kind} for {robot}: {exc}"
+            head = MESSAGE_HEAD.pack(0x05, MESSAGE_FIXED + len(data), ch.id, seq, t, t)
+        except Exception:
+            self._encode_error(f"bad log time {t!r} for {ch.kind} of {ch.robot}")
             return
-        if self._writer is None and not self._open():
-            self._dropped_io += 1
+        self._chunk.add(head + data, np.array([ch.id], dtype=np.uint16), np.array([t], dtype=np.uint64),
+                        np.zeros(1, dtype=np.uint64))
+
+    def _write_open_chunk(self) -> None:
+        chunk = self._chunk
+        if chunk.count == 0:
             return
+        self._chunk = _Chunk()
+        if self._mcap is None and not self._open():
+            self._dropped_io += chunk.count
+            return
+        cids, times, offsets = chunk.index_arrays()
         try:
-            ch = self._channels.get((kind, robot))  # [channel id, last sequence] in this file
-            if ch is None:
-                ch = self._register(kind, robot)
-            ch[1] += 1
-            self._writer.add_message_fast(ch[0], log_time_ns, data, ch[1])
-            self._pending += 1
-            if log_time_ns > self._last_log_time_ns:
-                self._last_log_time_ns = log_time_ns
+            self._declare(np.unique(cids).tolist())
+            self._mcap.add_chunk(b"".join(chunk.parts), cids, times, offsets)  # type: ignore[union-attr]
         except OSError as exc:
-            self._pending += 1
+            self._pending += chunk.count
             self._fail(exc)
+            return
+        self._pending += chunk.count
+        end = int(times.max())
+        if end > self._last_log_time_ns:
+            self._last_log_time_ns = end
 
-    def _register(self, kind: str, robot: str | None) -> list[int]:
-        assert self._writer is not None
-        sid = self._schemas.get(kind)
-        if sid is None:
-            name, schema = codec_bridge.schema_for(kind)
-            sid = self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=schema)
-            self._schemas[kind] = sid
-        meta = {"kind": kind}
-        if robot is not None:
-            meta["robot"] = robot
-        cid = self._writer.register_channel(topic=topic_for(kind, robot), message_encoding=MESSAGE_ENCODING,
-                                            schema_id=sid, metadata=meta)
-        ch = self._channels[(kind, robot)] = [cid, 0]
-        return ch
+    def _declare(self, channel_ids: Any) -> None:
+        """Schema and channel records of the chunk's channels that this file has not declared yet."""
+        f = self._mcap
+        assert f is not None
+        for cid in channel_ids:
+            if f.has_channel(cid):
+                continue
+            ch = self._by_id[cid - 1]
+            sid = self._schema_ids[ch.kind]
+            if not f.has_schema(sid):
+                name, schema = codec_bridge.schema_for(ch.kind)
+                f.add_schema(sid, name, SCHEMA_ENCODING, schema)
+            meta = {"kind": ch.kind}
+            if ch.robot is not None:
+                meta["robot"] = ch.robot
+            f.add_channel(cid, topic_for(ch.kind, ch.robot), MESSAGE_ENCODING, sid, meta)
 
     def _open(self) -> bool:
         now = time.monotonic()
@@ -327,11 +488,11 @@ class McapRecorder:
             return False
         self._files += 1
         path = self.directory / log_file_name(self.file_prefix, self.session, self._files)
+        f = None
         try:
             f = open(path, "wb")
-            w = FastWriter(f, chunk_size=self.chunk_size, compression=self._compression, zstd_level=self.zstd_level)
-            w.start(profile="", library=LIBRARY)
-            w.add_metadata(
+            m = McapChunkFile(f, compression=self.compression, zstd_level=self.zstd_level, library=LIBRARY)
+            m.add_metadata(
                 "ffcomp",
                 {
                     "format": "ffcomp-log",
@@ -343,26 +504,26 @@ class McapRecorder:
                     "message_encoding": MESSAGE_ENCODING,
                 },
             )
-            w.flush()
+            f.flush()
         except OSError as exc:
             self._write_errors += 1
             self._last_error = f"cannot open {path}: {exc}"
             self._next_open_try = now + self.retry_interval
             self._emit({"event": "error", "reason": "write_error", "file": str(path), "error": str(exc)})
-            try:
-                f.close()  # type: ignore[possibly-undefined]
-            except Exception:
-                pass
+            if f is not None:
+                try:
+                    f.close()
+                except Exception:
+                    pass
             return False
-        self._file, self._writer, self._current, self._opened_at = f, w, path, now
-        self._channels, self._schemas = {}, {}
+        self._file, self._mcap, self._current, self._opened_at = f, m, path, now
         return True
 
     def _flush(self) -> None:
-        if self._writer is None or self._pending == 0:
+        if self._mcap is None or self._pending == 0:
             return
         try:
-            self._writer.flush()
+            self._file.flush()
             if self.fsync:
                 os.fsync(self._file.fileno())
         except OSError as exc:
@@ -383,49 +544,41 @@ class McapRecorder:
         self._next_open_try = time.monotonic() + self.retry_interval
 
     def _abandon(self) -> None:
-        self._bytes_closed += self._current_size()
+        if self._mcap is not None:
+            self._bytes_closed += self._mcap.size
         try:
             self._file.close()
         except Exception:  # closing flushes a buffer that may fail again; the file is gone anyway
             pass
-        self._file = self._writer = self._current = None
+        self._file = self._mcap = self._current = None
 
     def _maybe_rotate(self) -> None:
-        if self._writer is None:
+        if self._mcap is None:
             return
-        if self._current_size() >= self.rotate_bytes or time.monotonic() - self._opened_at >= self.rotate_seconds:
+        if self._mcap.size >= self.rotate_bytes or time.monotonic() - self._opened_at >= self.rotate_seconds:
             self._finish_file()
 
     def _finish_file(self) -> None:
-        if self._writer is None:
+        if self._mcap is None:
             return
         try:
-            self._writer.finish()  # closes the open chunk, writes summary + footer
+            self._mcap.finish()  # summary + footer
             self._file.flush()
             if self.fsync or self._stop.is_set():
                 os.fsync(self._file.fileno())
             self._written += self._pending
             self._pending = 0
-            self._bytes_closed += self._current_size()
+            self._bytes_closed += self._mcap.size
             self._file.close()
-            self._file = self._writer = self._current = None
+            self._file = self._mcap = self._current = None
         except OSError as exc:
             self._fail(exc)
 
-    def _current_size(self) -> int:
-        f = self._file
-        if f is None:
-            return 0
-        try:
-            return f.tell()
-        except (OSError, ValueError):
-            return 0
-
     def _report_drops(self) -> None:
         """Writing works (again): put the drop count into the log so a reader sees the hole."""
+        self._dropping = False  # first: a drop from now on sets it again
         total = self._dropped_queue_full + self._dropped_io + self._encode_errors
         new = total - self._reported_drops
-        self._dropping = False
         if new <= 0:
             return
         self._reported_drops = total
@@ -442,7 +595,12 @@ class McapRecorder:
                 "last_error": self._last_error,
             },
         )
-        self._write_one("event", None, event, time.time_ns())
+        # written past the queue limit on purpose: this one record says what the limit cost
+        ch = self._channel("event", None)
+        ch.seq = (ch.seq + 1) & 0xFFFFFFFF
+        self._add_one(ch, self._encode(event), time.time_ns(), ch.seq)
+        self._write_open_chunk()
+        self._flush()
 
     def _emit(self, event: dict[str, Any]) -> None:
         if self._on_event is None:

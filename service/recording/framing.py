@@ -1,0 +1,138 @@
+"""Learning samples framed in bulk as MCAP message records (the recorder's writer thread).
+
+A sample record is a msgpack map of fixed shape (records.sample_record): three ints, two floats,
+five float vectors and a bool. Building the dict and encoding it costs ~3.5 µs per sample in a hot
+loop and ~20 µs on the server's busy learning thread, for the most frequent record there is (one
+per robot per measurement). So the learning thread only queues the values, and the writer frames
+everything queued at once: every record of one state/vector length is one row of a packed numpy
+structured array whose constant bytes (MCAP header opcode, msgpack keys and type markers) come
+from a template row, and whose values are assigned column by column.
+
+The bytes are valid msgpack that decodes to exactly ``sample_record(...)``'s dict (same keys in
+the same order, ints as ints, floats bit for bit, the bool as a bool); they differ from msgpack's
+own encoding only in that every int is written as uint64 and every array with a 16-bit length
+(a fixed layout; msgpack allows any width). A test checks the decoded values.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any, Sequence
+
+import numpy as np
+
+from service.recording.mcapfile import MESSAGE_FIXED
+
+PendingSample = tuple
+"""(channel id, log time ns, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned)"""
+HEADER = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"),
+                   ("publish_time", "<u8")])
+"""The MCAP message record header, packed (31 bytes): the record length excludes opcode and length"""
+_VECTORS = ("state", "delta_v", "v_meas", "label", "error")
+
+
+def _key(name: str) -> bytes:
+    raw = name.encode()
+    assert len(raw) < 32
+    return bytes([0xA0 | len(raw)]) + raw
+
+
+@lru_cache(maxsize=None)
+def _layout(n_state: int, n_axes: int) -> tuple[np.dtype, bytes]:
+    """(dtype, template row bytes) of one framed sample record with these vector lengths."""
+    fields: list[tuple[str, Any]] = []
+    const: dict[str, Any] = {}
+
+    def lit(name: str, raw: bytes) -> None:
+        fields.append((name, f"S{len(raw)}"))
+        const[name] = raw
+
+    def elem(name: str, marker: int, dtype: str) -> None:
+        fields.append((name + "_m", "u1"))
+        const[name + "_m"] = marker
+        fields.append((name, dtype))
+
+    item = np.dtype([("m", "u1"), ("x", ">f8")])
+    fields += [(name, HEADER.fields[name][0]) for name in HEADER.names]
+    lit("map", b"\x8b")  # fixmap of 11 entries
+    lit("k_v", _key("v") + b"\x01")
+    lit("k_n", _key("n"))
+    elem("n", 0xCF, ">u8")
+    lit("k_t_cmd", _key("t_cmd"))
+    elem("t_cmd", 0xCB, ">f8")
+    lit("k_t_meas", _key("t_meas"))
+    elem("t_meas", 0xCB, ">f8")
+    lit("k_seq", _key("seq"))
+    elem("seq", 0xCF, ">u8")
+    for name in _VECTORS:
+        n = n_state if name == "state" else n_axes
+        lit("k_" + name, _key(name) + b"\xdc" + n.to_bytes(2, "big"))  # key, array16 header
+        fields.append((name, item, (n,)))
+    lit("k_learned", _key("learned"))
+    fields.append(("learned", "u1"))
+    dtype = np.dtype(fields)  # packed: no padding between fields
+    template = np.zeros(1, dtype)
+    for name, value in const.items():
+        template[name] = value
+    for name in _VECTORS:
+        template[name]["m"] = 0xCB
+    template["op"] = 0x05
+    template["length"] = dtype.itemsize - 1 - 8  # the record length excludes opcode and length
+    assert dtype.itemsize - HEADER.itemsize + MESSAGE_FIXED == template["length"][0]
+    return dtype, template.tobytes()
+
+
+def frame_samples(samples: Sequence[PendingSample],
+                  sequences: Sequence[int]) -> list[tuple[bytes, np.ndarray, np.ndarray, np.ndarray]]:
+    """Frame ``samples`` (with their MCAP ``sequences``, in the same order) as message records.
+
+    Returns, per group of samples that share vector lengths, (the group's records back to back,
+    their channel ids, log times, and offsets in the records). Raises ValueError for a sample this
+    layout cannot hold (an int beyond uint64, a float that is not one, vectors of unequal
+    lengths), which the caller then encodes one by one."""
+    if not samples:
+        return []
+    n_states = np.fromiter(map(len, (s[6] for s in samples)), dtype=np.int64, count=len(samples))
+    n_axes_all = np.fromiter(map(len, (s[7] for s in samples)), dtype=np.int64, count=len(samples))
+    if (n_states == n_states[0]).all() and (n_axes_all == n_axes_all[0]).all():  # one robot class: the usual case
+        groups = {(int(n_states[0]), int(n_axes_all[0])): range(len(samples))}
+    else:
+        groups = {}
+        for i, key in enumerate(zip(n_states.tolist(), n_axes_all.tolist())):
+            groups.setdefault(key, []).append(i)
+    out = []
+    for (n_state, n_axes), idx in groups.items():
+        dtype, template = _layout(n_state, n_axes)
+        group = samples if len(idx) == len(samples) else [samples[i] for i in idx]
+        cols = list(zip(*group))
+        # the template repeated (a memcpy), then the values: broadcasting a structured row is ~40x slower
+        rows = np.frombuffer(bytearray(template * len(group)), dtype)
+        cids = _unsigned(cols[0], np.uint16, "channel id")
+        times = _unsigned(cols[1], np.uint64, "log time")
+        rows["channel"] = cids
+        rows["sequence"] = _unsigned(sequences if group is samples else [sequences[i] for i in idx], np.uint32,
+                                     "sequence")
+        rows["log_time"] = times
+        rows["publish_time"] = times
+        rows["n"] = _unsigned(cols[2], np.uint64, "sample n")
+        rows["t_cmd"] = np.array(cols[3], dtype=np.float64)
+        rows["t_meas"] = np.array(cols[4], dtype=np.float64)
+        rows["seq"] = _unsigned(cols[5], np.uint64, "sample seq")
+        for k, name in enumerate(_VECTORS):
+            width = n_state if name == "state" else n_axes
+            values = np.concatenate(cols[6 + k], dtype=np.float64)  # ~30 % faster than np.array(list of arrays)
+            if values.shape != (len(group) * width,):
+                raise ValueError(f"sample {name} vectors of unequal lengths")
+            rows[name]["x"] = values.reshape(len(group), width)
+        rows["learned"] = np.where(np.array(cols[11], dtype=bool), 0xC3, 0xC2)
+        out.append((rows.tobytes(), cids, times, dtype.itemsize * np.arange(len(group), dtype=np.uint64)))
+    return out
+
+
+def _unsigned(values: Sequence[int], dtype: Any, what: str) -> np.ndarray:
+    try:
+        out = np.array(values, dtype=dtype)
+    except (OverflowError, TypeError, ValueError):
+        raise ValueError(f"a {what} is not an unsigned int of {np.dtype(dtype).itemsize * 8} bits") from None
+    if out.ndim != 1:
+        raise ValueError(f"a {what} is not an int")
+    return out

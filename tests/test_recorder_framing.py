@@ -1,0 +1,170 @@
+"""The recorder's bulk paths: samples framed column by column (framing.py), record_pair and
+record_samples, against what record() with the same messages writes."""
+from __future__ import annotations
+
+import math
+import struct
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from service.recording import McapRecorder
+from service.recording.framing import frame_samples
+from service.recording.reader import LogSet
+from service.recording.records import sample_record
+
+
+def _canonical(x):
+    """Floats by their bits (NaN payloads and -0.0 included), so == compares bit for bit."""
+    if isinstance(x, float):
+        return ("f", struct.pack("<d", x))
+    if isinstance(x, dict):
+        return {k: _canonical(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_canonical(v) for v in x]
+    return (type(x).__name__, x)
+
+
+def _sample(rng, cid, n_state, n_axes, **over):
+    s = {"cid": cid, "t": 1_700_000_000_000_000_000 + int(rng.integers(0, 10**9)), "n": int(rng.integers(1, 2**40)),
+         "t_cmd": float(rng.normal()), "t_meas": float(rng.normal()), "seq": int(rng.integers(0, 2**40)),
+         "state": rng.normal(size=n_state), "delta_v": rng.normal(size=n_axes), "v_meas": rng.normal(size=n_axes),
+         "label": rng.normal(size=n_axes), "error": rng.normal(size=n_axes), "learned": bool(rng.integers(0, 2))}
+    s.update(over)
+    return s
+
+
+def _as_tuple(s):
+    return (s["cid"], s["t"], s["n"], s["t_cmd"], s["t_meas"], s["seq"], s["state"], s["delta_v"], s["v_meas"],
+            s["label"], s["error"], s["learned"])
+
+
+def test_framed_samples_decode_to_exactly_the_sample_record():
+    """Two robot classes in one batch, extreme floats and ints: every framed record is an MCAP
+    message record whose body decodes (msgpack) to sample_record's dict, key order, types and float
+    bits included."""
+    rng = np.random.default_rng(7)
+    specials = np.array([np.nan, -np.nan, np.inf, -np.inf, -0.0, 5e-324, 1.7976931348623157e308, 0.1])
+    samples = [_sample(rng, 1 + i % 5, 6 if i % 3 else 8, 3) for i in range(40)]
+    samples[4]["state"][:] = specials[:6]
+    samples[3]["state"][:] = specials
+    samples[7].update(n=2**64 - 1, seq=0, t_cmd=-0.0, t_meas=math.inf, learned=True)
+    samples[5].update(n=1, seq=2**64 - 1, t_cmd=7, t=0)  # an int time (a client's) becomes a float, like sample_record
+    samples.append(_sample(rng, 9, 1, 1))
+    seqs = [100 + i for i in range(len(samples))]
+    got = {}
+    for records, cids, times, offsets in frame_samples([_as_tuple(s) for s in samples], seqs):
+        assert len(cids) == len(times) == len(offsets)
+        ends = list(offsets[1:]) + [len(records)]
+        for cid, t, a, b in zip(cids.tolist(), times.tolist(), offsets.tolist(), ends):
+            op, length, ch, seq, log_time, pub = struct.unpack_from("<BQHIQQ", records, a)
+            assert (op, ch, log_time, pub) == (0x05, cid, t, t) and length == b - a - 9
+            got[seq] = msgpack.unpackb(records[a + 31:b])
+    assert sorted(got) == seqs
+    for s, seq in zip(samples, seqs):
+        want = sample_record(s["n"], t_cmd=s["t_cmd"], t_meas=s["t_meas"], seq=s["seq"], state=s["state"],
+                             delta_v=s["delta_v"], v_meas=s["v_meas"], label=s["label"], error=s["error"],
+                             learned=s["learned"])
+        assert list(got[seq]) == list(want)
+        assert _canonical(got[seq]) == _canonical(want)
+
+
+@pytest.mark.parametrize("bad", [{"n": 2**64}, {"seq": -1}, {"t_cmd": "soon"}, {"t": -1}])
+def test_values_outside_the_fixed_layout_are_refused(bad):
+    rng = np.random.default_rng(1)
+    with pytest.raises(ValueError):
+        frame_samples([_as_tuple(_sample(rng, 1, 6, 3, **bad))], [1])
+
+
+def _read(path):
+    out = {}
+    for r in LogSet.of([path]).records():
+        out.setdefault(r.topic, []).append((r.log_time_ns, r.sequence, _canonical(r.message)))
+    return out
+
+
+def test_pair_and_batch_calls_log_what_single_records_log(tmp_path):
+    """record_pair and record_samples write the same channels, sequences, log times and messages
+    as the equivalent record() calls."""
+    from schemas import codec
+
+    rng = np.random.default_rng(3)
+    bulk = McapRecorder(tmp_path / "bulk", flush_interval=0.01, chunk_size=2048)
+    single = McapRecorder(tmp_path / "single", flush_interval=0.01, chunk_size=2048)
+    t = time.time_ns()
+    for i in range(200):
+        robot = f"r{i % 3}"
+        req = codec.encode_predict_request(0.01 * i, i, [0.1, 0.2, 0.3])
+        rep = codec.encode({"v": 1, "seq": i, "t": 0.01 * i, "delta_v": [0.0] * 3, "v_cmd": [0.1] * 3,
+                            "compensating": False, "model": {"samples": i, "model_size": 0, "frozen": False}})
+        bulk.record_pair(("predict_request", "predict_reply"), robot, req, rep, t + i)
+        single.record("predict_request", robot, req, t + i)
+        single.record("predict_reply", robot, rep, t + i)
+        if i % 2:
+            s = _sample(rng, 0, 6, 3, n=i)
+            bulk.record_samples([(robot, *_as_tuple(s)[2:])], t + i)
+            single.record("sample", robot, sample_record(
+                s["n"], t_cmd=s["t_cmd"], t_meas=s["t_meas"], seq=s["seq"], state=s["state"], delta_v=s["delta_v"],
+                v_meas=s["v_meas"], label=s["label"], error=s["error"], learned=s["learned"]), t + i)
+    bulk.close()
+    single.close()
+    a, b = _read(tmp_path / "bulk"), _read(tmp_path / "single")
+    assert set(a) == {f"/robot/r{k}/{kind}" for k in range(3) for kind in ("predict_request", "predict_reply", "sample")}
+    assert a == b
+    assert bulk.stats()["written"] == single.stats()["written"] == 200 * 2 + 100
+
+
+def test_samples_the_layout_cannot_hold_are_encoded_one_by_one_or_counted(tmp_path):
+    """A batch with a value outside the fixed layout is recorded through msgpack one by one: what
+    msgpack can encode is written (a negative seq), what it cannot (n beyond uint64) is counted as
+    an encode error, reported in the log, and nothing else is lost."""
+    rng = np.random.default_rng(4)
+    rec = McapRecorder(tmp_path, flush_interval=0.01)
+    ok = _sample(rng, 0, 6, 3, n=1)
+    negative = _sample(rng, 0, 6, 3, n=2, seq=-5)
+    huge = _sample(rng, 0, 6, 3, n=2**70)
+    rec.record_samples([("r1", *_as_tuple(x)[2:]) for x in (ok, negative, huge)], 10)
+    rec.record("event", None, {"v": 1, "event": "late"}, -3)  # a log time that is not a uint64
+    rec.record("event", None, {"v": 1, "event": "after"}, 11)
+    rec.close()
+    st = rec.stats()
+    assert st["encode_errors"] == 2 and st["dropped"] == 2 and st["written"] == 4
+    records = list(LogSet.of([tmp_path]).records())
+    assert [r.message["n"] for r in records if r.kind == "sample"] == [1, 2]
+    assert [r.message["seq"] for r in records if r.kind == "sample"] == [ok["seq"], -5]
+    events = [r.message for r in records if r.kind == "event"]
+    assert [e["event"] for e in events] == ["after", "drop"] and events[1]["detail"]["encode_errors"] == 2
+
+
+def test_bulk_calls_drop_and_count_when_the_queue_is_full(tmp_path):
+    rng = np.random.default_rng(5)
+    events = []
+    rec = McapRecorder(tmp_path, flush_interval=0.01, queue_size=10, on_event=events.append)
+    batch = [("r1", *_as_tuple(_sample(rng, 0, 6, 3, n=k + 1))[2:]) for k in range(11)]
+    rec.record_samples(batch, 1)  # 11 > 10: the whole batch is dropped, and counted
+    for _ in range(20_000):
+        rec.record_pair(("predict_request", "predict_reply"), "r1", b"\x80", b"\x80", 2)
+    rec.close()
+    st = rec.stats()
+    assert st["dropped_queue_full"] >= 11 and st["dropped"] == st["dropped_queue_full"]
+    assert st["written"] == sum(1 for _ in LogSet.of([tmp_path]).records())
+    assert events and events[0]["reason"] == "queue_full"
+
+
+def test_a_record_queued_before_a_sample_stays_before_it_in_the_file(tmp_path):
+    """More records queued than one writer slice, then a robot's config event, then its first
+    sample: in file order (what replay reads) the event still comes first."""
+    from service.recording.writer import SLICE
+
+    rng = np.random.default_rng(6)
+    rec = McapRecorder(tmp_path, flush_interval=5.0)
+    for i in range(SLICE + 50):
+        rec.record("observe", "r0", {"v": 1, "t": float(i), "v_meas": [0.0, 0.0, 0.0]}, i + 1)
+    rec.record("event", "r1", {"v": 1, "event": "config", "detail": {"n": 0}}, 10_000)
+    rec.record_samples([("r1", *_as_tuple(_sample(rng, 0, 6, 3, n=1))[2:])], 10_001)
+    assert rec.drain()
+    rec.close()
+    order = [r.kind for r in LogSet.of([tmp_path]).records() if r.robot == "r1"]
+    assert order == ["event", "sample"]
