@@ -214,6 +214,7 @@ def _check_message_indexes(raw):
     """Every message index entry of every chunk points at a message record of its channel with
     its log time, and the entries cover every message of the chunk (what seeking readers use)."""
     import io
+
     import zstandard
 
     summary = make_reader(io.BytesIO(raw)).get_summary()
@@ -242,7 +243,20 @@ def _check_message_indexes(raw):
             pos += 9 + length
         assert entries == count
         total += count
+        # the chunk record is exactly chunk_length long, and its message indexes exactly follow it
+        op, length = struct.unpack_from("<BQ", raw, ci.chunk_start_offset)
+        assert op == 0x06 and 9 + length == ci.chunk_length
+        at = ci.chunk_start_offset + ci.chunk_length
+        while raw[at] == 0x07:
+            at += 9 + struct.unpack_from("<Q", raw, at + 1)[0]
+        assert at - ci.chunk_start_offset - ci.chunk_length == ci.message_index_length
     assert total == summary.statistics.message_count
+    # the footer's CRC: over the summary section and the footer's own fields before it
+    import zlib
+
+    footer = raw[-8 - 29: -8]
+    op, _length, summary_start, offsets_start, crc = struct.unpack("<BQQQI", footer)
+    assert op == 0x02 and crc == zlib.crc32(raw[summary_start: len(raw) - 8 - 29] + footer[:-4])
 
 
 @pytest.mark.parametrize("compression, level", [("zstd", 1), ("zstd", 3), ("none", 3)])

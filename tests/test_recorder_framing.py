@@ -71,11 +71,17 @@ def test_framed_samples_decode_to_exactly_the_sample_record():
         assert _canonical(got[seq]) == _canonical(want)
 
 
-@pytest.mark.parametrize("bad", [{"n": 2**64}, {"seq": -1}, {"t_cmd": "soon"}, {"t": -1}])
+@pytest.mark.parametrize("bad", [
+    {"n": 2**64}, {"seq": -1}, {"seq": np.int64(-1)}, {"n": 2.0}, {"t_cmd": "soon"}, {"t_meas": None},
+    {"t": -1}, {"t": 1.5}, {"v_meas": np.zeros(4)}, {"label": np.zeros(2)}, {"error": np.array([None] * 3)},
+])
 def test_values_outside_the_fixed_layout_are_refused(bad):
+    """Whatever the layout cannot hold exactly is refused (the recorder then goes through msgpack
+    one by one), never wrapped, truncated or misaligned: one bad sample among good ones suffices."""
     rng = np.random.default_rng(1)
+    good = [_as_tuple(_sample(rng, 1, 6, 3)) for _ in range(3)]
     with pytest.raises(ValueError):
-        frame_samples([_as_tuple(_sample(rng, 1, 6, 3, **bad))], [1])
+        frame_samples(good + [_as_tuple(_sample(rng, 1, 6, 3, **bad))], [1, 2, 3, 4])
 
 
 def _read(path):
@@ -144,12 +150,16 @@ def test_bulk_calls_drop_and_count_when_the_queue_is_full(tmp_path):
     rec = McapRecorder(tmp_path, flush_interval=0.01, queue_size=10, on_event=events.append)
     batch = [("r1", *_as_tuple(_sample(rng, 0, 6, 3, n=k + 1))[2:]) for k in range(11)]
     rec.record_samples(batch, 1)  # 11 > 10: the whole batch is dropped, and counted
-    for _ in range(20_000):
+    pairs = 20_000
+    for _ in range(pairs):
         rec.record_pair(("predict_request", "predict_reply"), "r1", b"\x80", b"\x80", 2)
     rec.close()
     st = rec.stats()
-    assert st["dropped_queue_full"] >= 11 and st["dropped"] == st["dropped_queue_full"]
-    assert st["written"] == sum(1 for _ in LogSet.of([tmp_path]).records())
+    records = list(LogSet.of([tmp_path]).records())
+    requests = sum(1 for r in records if r.kind == "predict_request")
+    assert requests == sum(1 for r in records if r.kind == "predict_reply") > 0  # pairs stay whole
+    assert st["dropped_queue_full"] == 11 + 2 * (pairs - requests) and st["dropped"] == st["dropped_queue_full"]
+    assert st["written"] == len(records) == 2 * requests + sum(1 for r in records if r.kind == "event")
     assert events and events[0]["reason"] == "queue_full"
 
 

@@ -29,7 +29,8 @@ class LiveRobot:
 
 class LiveSim:
     """Learns from a simulated omni robot (v_meas = v_cmd·0.8 − 0.05 + noise) and records every
-    predict, observe, sample, summary and robot event exactly as the server is asked to."""
+    predict, observe, sample, summary and robot event exactly as the server is asked to (through
+    record_pair and record_samples where the recorder has them, as the server does)."""
 
     def __init__(self, recorder: Any, learner: str = "rls", params: dict[str, Any] | None = None,
                  settings: dict[str, Any] | None = None) -> None:
@@ -62,17 +63,27 @@ class LiveSim:
         v_des = np.array([np.sin(r.t), 0.5 * np.cos(0.7 * r.t), 0.3 * np.sin(1.3 * r.t)])
         a_des = np.array([np.cos(r.t), -0.35 * np.sin(0.7 * r.t), 0.39 * np.cos(1.3 * r.t)])
         req = codec.predict_request(r.t, r.seq, v_des, a_des)
-        self._record("predict_request", robot, req)
         pred = r.comp.predict(v_des, a_des)
-        self._record("predict_reply", robot, codec.predict_reply(
-            r.seq, r.t, pred.delta_v, pred.v_cmd, pred.compensating, r.comp.learner_samples, 0, r.comp.frozen))
+        reply = codec.predict_reply(
+            r.seq, r.t, pred.delta_v, pred.v_cmd, pred.compensating, r.comp.learner_samples, 0, r.comp.frozen)
+        if hasattr(self.rec, "record_pair"):  # the MCAP recorder: the calls the server makes
+            self.rec.record_pair(("predict_request", "predict_reply"), robot, req, reply, time.time_ns())
+            self.sent += 2
+        else:
+            self._record("predict_request", robot, req)
+            self._record("predict_reply", robot, reply)
         v_meas = pred.v_cmd * 0.8 - 0.05 + r.rng.normal(0, 0.01, 3)
         self._record("observe", robot, codec.observe(r.t + 0.1, v_meas))
         res = r.comp.learn(pred.state, pred.delta_v, v_meas)
         r.n += 1
-        self._record("sample", robot, sample_record(
-            r.n, t_cmd=r.t, t_meas=r.t + 0.1, seq=r.seq, state=pred.state, delta_v=pred.delta_v,
-            v_meas=v_meas, label=res.label, error=res.error, learned=res.learned))
+        if hasattr(self.rec, "record_samples"):  # as the server's learning worker records them
+            self.rec.record_samples([(robot, r.n, r.t, r.t + 0.1, r.seq, pred.state, pred.delta_v, v_meas, res.label,
+                                      res.error, res.learned)], time.time_ns())
+            self.sent += 1
+        else:
+            self._record("sample", robot, sample_record(
+                r.n, t_cmd=r.t, t_meas=r.t + 0.1, seq=r.seq, state=pred.state, delta_v=pred.delta_v,
+                v_meas=v_meas, label=res.label, error=res.error, learned=res.learned))
 
     def event(self, robot: str, name: str) -> None:
         r = self.robots[robot]

@@ -80,8 +80,9 @@ def test_replay_reads_a_log_without_footer(tmp_path, capsys):
     rec = McapRecorder(tmp_path / "log", flush_interval=0.02)
     sim = LiveSim(rec)
     sim.add("r1")
-    sim.run(200, ["r1"])
-    assert rec.drain()
+    for _ in range(10):  # in flush intervals, as a live server writes: each interval's samples follow its records
+        sim.run(20, ["r1"])
+        assert rec.drain()
     path = tmp_path / "log" / rec.position()["file"]
     data = path.read_bytes()
     rec.close()

@@ -91,10 +91,14 @@ def frame_samples(samples: Sequence[PendingSample],
     lengths), which the caller then encodes one by one."""
     if not samples:
         return []
-    n_states = np.fromiter(map(len, (s[6] for s in samples)), dtype=np.int64, count=len(samples))
-    n_axes_all = np.fromiter(map(len, (s[7] for s in samples)), dtype=np.int64, count=len(samples))
+    n = len(samples)
+    n_states = np.fromiter(map(len, (s[6] for s in samples)), dtype=np.int64, count=n)
+    n_axes_all = np.fromiter(map(len, (s[7] for s in samples)), dtype=np.int64, count=n)
+    for k in (8, 9, 10):  # v_meas, label, error: as long as delta_v, sample by sample
+        if not (np.fromiter(map(len, (s[k] for s in samples)), dtype=np.int64, count=n) == n_axes_all).all():
+            raise ValueError(f"sample {_VECTORS[k - 6]} and delta_v differ in length")
     if (n_states == n_states[0]).all() and (n_axes_all == n_axes_all[0]).all():  # one robot class: the usual case
-        groups = {(int(n_states[0]), int(n_axes_all[0])): range(len(samples))}
+        groups = {(int(n_states[0]), int(n_axes_all[0])): range(n)}
     else:
         groups = {}
         for i, key in enumerate(zip(n_states.tolist(), n_axes_all.tolist())):
@@ -114,25 +118,34 @@ def frame_samples(samples: Sequence[PendingSample],
         rows["log_time"] = times
         rows["publish_time"] = times
         rows["n"] = _unsigned(cols[2], np.uint64, "sample n")
-        rows["t_cmd"] = np.array(cols[3], dtype=np.float64)
-        rows["t_meas"] = np.array(cols[4], dtype=np.float64)
+        rows["t_cmd"] = _real(cols[3], "t_cmd")
+        rows["t_meas"] = _real(cols[4], "t_meas")
         rows["seq"] = _unsigned(cols[5], np.uint64, "sample seq")
         for k, name in enumerate(_VECTORS):
             width = n_state if name == "state" else n_axes
-            values = np.concatenate(cols[6 + k], dtype=np.float64)  # ~30 % faster than np.array(list of arrays)
-            if values.shape != (len(group) * width,):
-                raise ValueError(f"sample {name} vectors of unequal lengths")
+            values = np.concatenate(cols[6 + k])  # ~30 % faster than np.array(list of arrays)
+            if values.dtype.kind not in "fiu" or values.shape != (len(group) * width,):
+                raise ValueError(f"sample {name}: not vectors of {width} numbers")
             rows[name]["x"] = values.reshape(len(group), width)
         rows["learned"] = np.where(np.array(cols[11], dtype=bool), 0xC3, 0xC2)
         out.append((rows.tobytes(), cids, times, dtype.itemsize * np.arange(len(group), dtype=np.uint64)))
     return out
 
 
-def _unsigned(values: Sequence[int], dtype: Any, what: str) -> np.ndarray:
-    try:
-        out = np.array(values, dtype=dtype)
-    except (OverflowError, TypeError, ValueError):
-        raise ValueError(f"a {what} is not an unsigned int of {np.dtype(dtype).itemsize * 8} bits") from None
-    if out.ndim != 1:
+def _unsigned(values: Sequence[Any], dtype: Any, what: str) -> np.ndarray:
+    """``values`` as ``dtype`` if every one is a Python int that fits it; else ValueError (never a
+    wrapped negative, a truncated float or a None; numpy's own inference turns big ints into floats)."""
+    if set(map(type, values)) != {int}:
         raise ValueError(f"a {what} is not an int")
-    return out
+    try:
+        return np.array(values, dtype=dtype)
+    except OverflowError:
+        raise ValueError(f"a {what} is not an unsigned int of {np.dtype(dtype).itemsize * 8} bits") from None
+
+
+def _real(values: Sequence[Any], what: str) -> np.ndarray:
+    """``values`` as float64 if every one is a Python float or int (what sample_record's float()
+    takes from the server); else ValueError."""
+    if not set(map(type, values)) <= {float, int}:
+        raise ValueError(f"a {what} is not a number")
+    return np.array(values, dtype=np.float64)

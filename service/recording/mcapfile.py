@@ -1,14 +1,14 @@
-"""One MCAP file written from chunks whose message records were framed elsewhere (the recorder's
-producers frame each message into the open chunk as they record it; see writer.py).
+"""One MCAP file written a whole chunk at a time, from message records framed elsewhere (the
+recorder's writer thread frames them in bulk: writer.py, framing.py).
 
-mcap's ``Writer`` takes one message per call and frames, indexes and counts it in Python on the
-thread that calls it: ~4 µs per record on this machine, and a thread that competes with the server
-for the GIL. Here a whole chunk is one call: compress it (zstd releases the GIL), write it and its
-message indexes, count it. Everything else is the MCAP spec's plain layout, written with the mcap
-package's own record classes: magic, header, metadata, schema and channel records in the data
-section (each before the first chunk that uses it, so a file cut short by a crash stays readable),
-then at :meth:`finish` the data end, the summary (schemas, channels, statistics, chunk and metadata
-indexes, summary offsets) and the footer, the same groups mcap's Writer writes.
+mcap's ``Writer`` takes one message per call and frames, indexes and counts it field by field in
+Python: ~10 µs per message on this machine (mcap 1.6's add_message). Here a whole chunk is one
+call: compress it (zstd releases the GIL), write it and its message indexes, count it. Everything
+else is the MCAP spec's plain layout, written with the mcap package's own record classes: magic,
+header, metadata, schema and channel records in the data section (each before the first chunk
+that uses it, so a file cut short by a crash stays readable), then at :meth:`finish` the data
+end, the summary (schemas, channels, statistics, chunk and metadata indexes, summary offsets) and
+the footer: the groups mcap's Writer writes, with the same CRCs.
 """
 from __future__ import annotations
 

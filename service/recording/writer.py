@@ -27,6 +27,7 @@ reader sees the hole a lost chunk leaves.
 """
 from __future__ import annotations
 
+import io
 import os
 import threading
 import time
@@ -50,7 +51,7 @@ LIBRARY = "ffcomp-recorder"
 # ~3 % larger files (measured on an SSL-load log: 116 against 158 µs per 44 KB chunk, ratio 3.28 against 3.38)
 ZSTD_LEVEL = 1
 SLICE = 64  # records framed per step of the writer, which yields the GIL between steps (p99 of predict)
-WAKE_AT = 256  # queued records that wake the writer before the next flush (bounds its GIL bursts)
+WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
 
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -122,6 +123,7 @@ class McapRecorder:
             raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
         if not 1 <= zstd_level <= 22:
             raise ValueError(f"zstd_level must be 1..22, got {zstd_level!r}")
+        McapChunkFile(io.BytesIO(), compression=compression, zstd_level=zstd_level)  # lz4 installed? (ValueError)
         self.compression = compression
         self.zstd_level = int(zstd_level)
         self.directory = Path(directory)
@@ -178,6 +180,7 @@ class McapRecorder:
         self._stop = threading.Event()
         self._wake = threading.Event()  # WAKE_AT records queued, or drain()/close(): write now
         self._flush_now = False
+        self._busy = False  # the writer holds records that are neither queued nor in the open chunk
         self._idle = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ffcomp-recorder", daemon=True)
         self._thread.start()
@@ -194,11 +197,11 @@ class McapRecorder:
         if ch is None:
             ch = self._channel(kind, robot)
         q = self._queue
-        if len(q) >= self.queue_size or self._closed:
+        if len(q) + len(self._samples) >= self.queue_size or self._closed:
             self._drop()
             return
         q.append((ch, message, log_time_ns))
-        if len(q) == WAKE_AT:
+        if len(q) >= WAKE_AT:
             self._wake.set()
 
     def record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
@@ -209,11 +212,11 @@ class McapRecorder:
         if ch is None or ch2 is None:
             ch, ch2 = self._channel(kinds[0], robot), self._channel(kinds[1], robot)
         q = self._queue
-        if len(q) >= self.queue_size or self._closed:
+        if len(q) + len(self._samples) + 1 >= self.queue_size or self._closed:
             self._drop(2)
             return
         q.append((ch, request, log_time_ns, ch2, reply))
-        if len(q) == WAKE_AT:
+        if len(q) >= WAKE_AT:
             self._wake.set()
 
     def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
@@ -222,15 +225,18 @@ class McapRecorder:
         as they are (framing.py encodes them in bulk). The arrays must not change afterwards (the
         learning worker's are fresh per sample)."""
         q = self._samples
-        if len(q) + len(samples) > self.queue_size or self._closed:
+        if len(q) + len(self._queue) + len(samples) > self.queue_size or self._closed:
             self._drop(len(samples))
             return
         channels = self._channels
-        for s in samples:
+        ids = []
+        for s in samples:  # every channel first: a bad robot id refuses the whole batch, queues none of it
             ch = channels.get(("sample", s[0]))
             if ch is None:
                 ch = self._channel("sample", s[0])
-            q.append((ch.id, log_time_ns, *s[1:]))
+            ids.append(ch.id)
+        for cid, s in zip(ids, samples):
+            q.append((cid, log_time_ns, *s[1:]))
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -316,7 +322,8 @@ class McapRecorder:
             self._emit({"event": "drop", "reason": "queue_full", "queue_size": self.queue_size})
 
     def _empty(self) -> bool:
-        return not self._queue and not self._samples and self._chunk.count == 0 and self._pending == 0
+        return (not self._busy and not self._queue and not self._samples and self._chunk.count == 0
+                and self._pending == 0)
 
     # ------------------------------------------------------------------------------ writer thread
     def _run(self) -> None:
@@ -325,16 +332,18 @@ class McapRecorder:
         while True:
             self._cpu_s = time.thread_time() - cpu0
             stopping = self._stop.is_set()
-            self._frame_queued()
             now = time.monotonic()
-            if now >= next_flush or stopping or self._flush_now:
-                self._flush_now = False
-                self._write_open_chunk()
-                self._flush()
-                self._maybe_rotate()
-                if stopping or (self._dropping and self._mcap is not None and now >= self._next_drop_report):
-                    self._next_drop_report = now + 1.0  # at most one drop event per second
-                    self._report_drops()
+            flush = now >= next_flush or stopping or self._flush_now
+            self._busy = True
+            try:
+                self._step(flush, stopping, now)
+            except Exception as exc:  # a bug here must not end recording for the server's life
+                self._write_errors += 1
+                self._last_error = f"recorder: {type(exc).__name__}: {exc}"
+                self._dropping = True
+            finally:
+                self._busy = False
+            if flush:
                 next_flush = now + self.flush_interval
             if stopping and not self._queue and not self._samples:
                 break
@@ -343,18 +352,33 @@ class McapRecorder:
             # Sleep until the next flush, or until WAKE_AT records are queued.
             self._wake.wait(max(0.0, next_flush - time.monotonic()))
             self._wake.clear()
-        self._write_open_chunk()
-        self._finish_file()
-        self._idle.set()
+        try:
+            self._write_open_chunk()
+            self._finish_file()
+        finally:
+            self._idle.set()
+
+    def _step(self, flush: bool, stopping: bool, now: float) -> None:
+        self._frame_queued()
+        if flush:
+            self._flush_now = False
+            self._write_open_chunk()
+            self._flush()
+            self._maybe_rotate()
+            if stopping or (self._dropping and self._mcap is not None and now >= self._next_drop_report):
+                self._next_drop_report = now + 1.0  # at most one drop event per second
+                self._report_drops()
 
     def _frame_queued(self) -> None:
         """Frame what was queued when called into the open chunk, SLICE records at a time (what
         comes meanwhile waits for the next call: the flush comes first); write full chunks.
 
         Records first, then samples: a robot's config event (a record) is queued before its first
-        sample, and so it stays before it in the file (replay builds the model from it)."""
-        steps = [(self._queue, self._frame_slice, len(self._queue)),  # both counts first: a sample that
-                 (self._samples, self._frame_sample_slice, len(self._samples))]  # comes later waits
+        sample, and so it stays before it in the file (replay builds the model from it). The
+        samples are counted before the records, so no sample is framed before a record that was
+        queued ahead of it."""
+        n_samples = len(self._samples)  # first: every record queued before these samples is counted next
+        steps = [(self._queue, self._frame_slice, len(self._queue)), (self._samples, self._frame_sample_slice, n_samples)]
         for q, frame, left in steps:
             while left > 0:
                 frame(q, min(left, SLICE))
@@ -449,14 +473,14 @@ class McapRecorder:
         if chunk.count == 0:
             return
         self._chunk = _Chunk()
-        if self._mcap is None and not self._open():
-            self._dropped_io += chunk.count
-            return
         cids, times, offsets = chunk.index_arrays()
         try:
+            if self._mcap is None and not self._open():
+                self._dropped_io += chunk.count
+                return
             self._declare(np.unique(cids).tolist())
             self._mcap.add_chunk(b"".join(chunk.parts), cids, times, offsets)  # type: ignore[union-attr]
-        except OSError as exc:
+        except Exception as exc:  # OSError (disk full, I/O), or a compressor error: the file is done for
             self._pending += chunk.count
             self._fail(exc)
             return
@@ -532,7 +556,7 @@ class McapRecorder:
         self._written += self._pending
         self._pending = 0
 
-    def _fail(self, exc: OSError) -> None:
+    def _fail(self, exc: Exception) -> None:
         """A write failed: what the file had not flushed is lost; abandon the file, retry later."""
         self._write_errors += 1
         self._dropped_io += self._pending
