@@ -1,12 +1,13 @@
 """Learning samples framed in bulk as MCAP message records (the recorder's writer thread).
 
 A sample record is a msgpack map of fixed shape (records.sample_record): three ints, two floats,
-five float vectors and a bool. Building the dict and encoding it costs ~3.5 µs per sample in a hot
-loop and ~20 µs on the server's busy learning thread, for the most frequent record there is (one
-per robot per measurement). So the learning thread only queues the values, and the writer frames
-everything queued at once: every record of one state/vector length is one row of a packed numpy
-structured array whose constant bytes (MCAP header opcode, msgpack keys and type markers) come
-from a template row, and whose values are assigned column by column.
+five float vectors and a bool. Building the dict and encoding it costs ~3.5 µs per sample in a
+hot loop and ~20 µs on the server's busy learning thread (measured at 11 robots x 100 Hz), for
+the most frequent record there is (one per robot per measurement). So the learning thread only
+queues the values, and the writer frames them in slices (writer.SLICE): every record of one
+state/vector length is one row of a packed numpy structured array whose constant bytes (MCAP
+header opcode, msgpack keys and type markers) come from a template row, and whose values are
+assigned column by column.
 
 The bytes are valid msgpack that decodes to exactly ``sample_record(...)``'s dict (same keys in
 the same order, ints as ints, floats bit for bit, the bool as a bool); they differ from msgpack's
