@@ -93,22 +93,23 @@ def frame_samples(samples: Sequence[PendingSample],
     if not samples:
         return []
     n = len(samples)
-    n_states = np.fromiter(map(len, (s[6] for s in samples)), dtype=np.int64, count=n)
-    n_axes_all = np.fromiter(map(len, (s[7] for s in samples)), dtype=np.int64, count=n)
-    for k in (8, 9, 10):  # v_meas, label, error: as long as delta_v, sample by sample
-        if not (np.fromiter(map(len, (s[k] for s in samples)), dtype=np.int64, count=n) == n_axes_all).all():
-            raise ValueError(f"sample {_VECTORS[k - 6]} and delta_v differ in length")
-    if (n_states == n_states[0]).all() and (n_axes_all == n_axes_all[0]).all():  # one robot class: the usual case
-        groups = {(int(n_states[0]), int(n_axes_all[0])): range(n)}
+    cols = list(zip(*samples))
+    widths = [set(map(len, cols[k])) for k in range(6, 11)]  # state, delta_v, v_meas, label, error
+    if all(len(w) == 1 for w in widths) and widths[1] == widths[2] == widths[3] == widths[4]:
+        (n_state,), (n_axis,) = widths[0], widths[1]  # one robot class: the usual case
+        groups: dict[tuple[int, int], Any] = {(n_state, n_axis): range(n)}
     else:
         groups = {}
-        for i, key in enumerate(zip(n_states.tolist(), n_axes_all.tolist())):
-            groups.setdefault(key, []).append(i)
+        for i, s in enumerate(samples):
+            if not len(s[7]) == len(s[8]) == len(s[9]) == len(s[10]):
+                raise ValueError("sample v_meas, label, error and delta_v differ in length")
+            groups.setdefault((len(s[6]), len(s[7])), []).append(i)
     out = []
     for (n_state, n_axes), idx in groups.items():
         dtype, template = _layout(n_state, n_axes)
-        group = samples if len(idx) == len(samples) else [samples[i] for i in idx]
-        cols = list(zip(*group))
+        group = samples if len(idx) == n else [samples[i] for i in idx]
+        if group is not samples:
+            cols = list(zip(*group))
         # the template repeated (a memcpy), then the values: broadcasting a structured row is ~40x slower
         rows = np.frombuffer(bytearray(template * len(group)), dtype)
         cids = _unsigned(cols[0], np.uint16, "channel id")

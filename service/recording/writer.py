@@ -51,6 +51,7 @@ LIBRARY = "ffcomp-recorder"
 # ~3 % larger files (measured on an SSL-load log: 116 against 158 µs per 44 KB chunk, ratio 3.28 against 3.38)
 ZSTD_LEVEL = 1
 SLICE = 64  # records framed per step of the writer, which yields the GIL between steps (p99 of predict)
+SAMPLE_SLICE = 128  # samples framed per step: one call per flush at the SSL load (each call costs ~100 µs fixed)
 WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
 
 EventSink = Callable[[dict[str, Any]], None]
@@ -370,7 +371,7 @@ class McapRecorder:
                 self._report_drops()
 
     def _frame_queued(self) -> None:
-        """Frame what was queued when called into the open chunk, SLICE records at a time (what
+        """Frame what was queued when called into the open chunk, a slice at a time (what
         comes meanwhile waits for the next call: the flush comes first); write full chunks.
 
         Records first, then samples: a robot's config event (a record) is queued before its first
@@ -378,11 +379,12 @@ class McapRecorder:
         samples are counted before the records, so no sample is framed before a record that was
         queued ahead of it."""
         n_samples = len(self._samples)  # first: every record queued before these samples is counted next
-        steps = [(self._queue, self._frame_slice, len(self._queue)), (self._samples, self._frame_sample_slice, n_samples)]
-        for q, frame, left in steps:
+        steps = [(self._queue, self._frame_slice, len(self._queue), SLICE),
+                 (self._samples, self._frame_sample_slice, n_samples, SAMPLE_SLICE)]
+        for q, frame, left, size in steps:
             while left > 0:
-                frame(q, min(left, SLICE))
-                left -= SLICE
+                frame(q, min(left, size))
+                left -= size
                 if self._chunk.size >= self.chunk_size:
                     self._write_open_chunk()
                 time.sleep(0)  # a predict waiting for the GIL gets it now, not after the switch interval
