@@ -22,9 +22,9 @@ class Recorder(Protocol):
 
     # Optional, for fewer calls on the server's busy threads (McapRecorder has both):
     # record_pair((kind, kind2), robot, request, reply, log_time_ns), a request and its reply;
-    # record_samples([(robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned),
-    # ...], log_time_ns), "sample" records as values. A Recorder without them gets record() calls
-    # (each sample as records.sample_record(...)).
+    # record_samples([(robot, *values), ...], log_time_ns), "sample" records as the values
+    # records.sample_record_of takes. A Recorder without them gets record() calls (each sample as
+    # sample_record_of(values)).
 
     def stats(self) -> dict[str, Any]:
         """{written, dropped, write_errors, files, current_file, ...}"""

@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 
 from service.hooks import NullRecorder, Recorder
-from service.recording.records import sample_record
+from service.recording.records import sample_record_of
 from service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
@@ -232,10 +232,8 @@ class LearningWorker:
         return True
 
     def _samples_as_records(self, samples: list[tuple], log_time_ns: int) -> None:
-        for robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned in samples:
-            self.recorder.record("sample", robot, sample_record(
-                n, t_cmd=t_cmd, t_meas=t_meas, seq=seq, state=state, delta_v=delta_v, v_meas=v_meas, label=label,
-                error=error, learned=learned), log_time_ns)
+        for s in samples:
+            self.recorder.record("sample", s[0], sample_record_of(s[1:]), log_time_ns)
 
     def _apply(self, c: ControlOp) -> None:
         try:

@@ -42,6 +42,14 @@ def sample_record(
     }
 
 
+def sample_record_of(values: Sequence[Any]) -> dict[str, Any]:
+    """sample_record from the tuple (n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error,
+    learned): how the learning worker hands samples to the recorder (Recorder.record_samples)."""
+    n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned = values
+    return sample_record(n, t_cmd=t_cmd, t_meas=t_meas, seq=seq, state=state, delta_v=delta_v, v_meas=v_meas,
+                         label=label, error=error, learned=learned)
+
+
 def robot_event(event: str, n: int, message: str | None = None, **detail: Any) -> dict[str, Any]:
     """A robot event (kind "event", robot set): reset, freeze, unfreeze, snapshot, restore, error…
 

@@ -42,7 +42,7 @@ from service.recording import codec_bridge
 from service.recording.framing import frame_samples
 from service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
 from service.recording.mcapfile import COMPRESSIONS, MESSAGE_FIXED, MESSAGE_HEAD, McapChunkFile
-from service.recording.records import sample_record
+from service.recording.records import sample_record_of
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -427,48 +427,41 @@ class McapRecorder:
                             np.array(offsets, dtype=np.uint64))
 
     def _frame_sample_slice(self, q: deque, n: int) -> None:
-        """The next ``n`` queued samples into the open chunk, framed in bulk."""
+        """The next ``n`` queued samples into the open chunk, framed in bulk; the channels'
+        sequences advance only if that succeeds (else the samples go as records, one by one)."""
         batch, seqs = [], []
+        seq_of: dict[int, int] = {}  # channel id -> its last sequence in this batch
         by_id, popleft = self._by_id, q.popleft
         for _ in range(n):
             s = popleft()
-            ch = by_id[s[0] - 1]
-            ch.seq = seq = (ch.seq + 1) & 0xFFFFFFFF
+            cid = s[0]
+            seq = seq_of[cid] = (seq_of.get(cid, by_id[cid - 1].seq) + 1) & 0xFFFFFFFF
             batch.append(s)
             seqs.append(seq)
         try:
             groups = frame_samples(batch, seqs)
-        except Exception:  # a value outside the fixed layout (not seen from the server): one by one
-            self._frame_samples_one_by_one(batch, seqs)
+        except Exception:  # a value outside the fixed layout (not seen from the server): through msgpack
+            self._frame_samples_as_records(batch)
             return
+        for cid, seq in seq_of.items():
+            by_id[cid - 1].seq = seq
         for group in groups:
             self._chunk.add(*group)
 
-    def _frame_samples_one_by_one(self, batch: list[tuple], seqs: list[int]) -> None:
-        for s, seq in zip(batch, seqs):
-            cid, t, n, t_cmd, t_meas, wire_seq, state, delta_v, v_meas, label, error, learned = s
+    def _frame_samples_as_records(self, batch: list[tuple]) -> None:
+        records: deque = deque()
+        for s in batch:
+            ch = self._by_id[s[0] - 1]
             try:
-                data = self._encode(sample_record(n, t_cmd=t_cmd, t_meas=t_meas, seq=wire_seq, state=state,
-                                                  delta_v=delta_v, v_meas=v_meas, label=label, error=error,
-                                                  learned=learned))
+                records.append((ch, sample_record_of(s[2:]), s[1]))
             except Exception as exc:
-                self._encode_error(f"cannot encode sample for {self._by_id[cid - 1].robot}: {exc}")
-                continue
-            self._add_one(self._by_id[cid - 1], data, t, seq)
+                self._encode_error(f"cannot encode sample for {ch.robot}: {exc}")
+        self._frame_slice(records, len(records))
 
     def _encode_error(self, why: str) -> None:
         self._encode_errors += 1
         self._last_error = why
         self._dropping = True
-
-    def _add_one(self, ch: _Channel, data: bytes, t: int, seq: int) -> None:
-        try:
-            head = MESSAGE_HEAD.pack(0x05, MESSAGE_FIXED + len(data), ch.id, seq, t, t)
-        except Exception:
-            self._encode_error(f"bad log time {t!r} for {ch.kind} of {ch.robot}")
-            return
-        self._chunk.add(head + data, np.array([ch.id], dtype=np.uint16), np.array([t], dtype=np.uint64),
-                        np.zeros(1, dtype=np.uint64))
 
     def _write_open_chunk(self) -> None:
         chunk = self._chunk
@@ -622,9 +615,7 @@ class McapRecorder:
             },
         )
         # written past the queue limit on purpose: this one record says what the limit cost
-        ch = self._channel("event", None)
-        ch.seq = (ch.seq + 1) & 0xFFFFFFFF
-        self._add_one(ch, self._encode(event), time.time_ns(), ch.seq)
+        self._frame_slice(deque([(self._channel("event", None), event, time.time_ns())]), 1)
         self._write_open_chunk()
         self._flush()
 
