@@ -573,14 +573,22 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
             for batch in modes:
                 for name in order:
                     key = label[name, batch]
-                    runs[key].append(fleet_load(clients[name], servers[name].pid, n_robots, hz, seconds / segments,
-                                                case=f"ab:{key}", rtts_out=rtts[key], batch=batch))
+                    before = _writer_cpu_s(clients[name])
+                    entry = fleet_load(clients[name], servers[name].pid, n_robots, hz, seconds / segments,
+                                       case=f"ab:{key}", rtts_out=rtts[key], batch=batch)
+                    after = _writer_cpu_s(clients[name])
+                    entry["writer_cpu_s"] = after - before if before is not None and after is not None else None
+                    runs[key].append(entry)
         out: dict[str, Any] = {"robots": n_robots, "hz": hz, "seconds_each": seconds, "segments": segments,
                                "order": "ABBA", "variants": {name: list(args) for name, args in variants.items()}}
         for name, entries in runs.items():
             msgs = sum(e["predicts"] + e["observes"] for e in entries)
             cpu_us = sum(e["server_cpu_us_per_msg"] * (e["predicts"] + e["observes"]) for e in entries)
+            writer = [e["writer_cpu_s"] for e in entries]
             out[name] = {"server_cpu_us_per_msg": round(cpu_us / max(1, msgs), 1),
+                         # of which the recorder's writer thread (its own clock: the least noisy part)
+                         "writer_cpu_us_per_msg": (round(1e6 * sum(writer) / max(1, msgs), 2)
+                                                   if None not in writer else None),
                          "segments_cpu_us_per_msg": [e["server_cpu_us_per_msg"] for e in entries],
                          "timeouts": sum(e["timeouts"] for e in entries),
                          **percentiles_us(rtts[name]),
@@ -600,19 +608,36 @@ RECORDING_VARIANTS: dict[str, Sequence[str]] = {"no_record": ["--no-record"], "r
 
 def recording_overhead(servers: dict[str, Service], seconds: float, segments: int) -> dict[str, Any]:
     """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
-    fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS)."""
+    fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS).
+
+    The figure is the median over segment pairs (each pair: the two variants back to back, ABBA)
+    of the pair's ratio: on a shared machine a slow spell moves single segments by +-15 %, and the
+    median is what such a spell does not move. The ratio of the totals is reported beside it."""
     ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
     ab["target_max_fraction"] = RECORDING_TARGET
     for suffix in ("", "_batch"):
         base = ab["no_record" + suffix]["server_cpu_us_per_msg"]
         rec = ab["record" + suffix]["server_cpu_us_per_msg"]
-        frac = round(rec / base - 1.0, 4) if base > 0 else None
-        ab["overhead_fraction" + suffix] = frac
-        ab["met" + suffix] = frac is not None and frac <= RECORDING_TARGET
-        # the same ratio per segment pair: how much the machine's noise moves it
         pairs = zip(ab["record" + suffix]["segments_cpu_us_per_msg"], ab["no_record" + suffix]["segments_cpu_us_per_msg"])
-        ab["overhead_fraction_segments" + suffix] = [round(r / b - 1.0, 4) for r, b in pairs if b > 0]
+        per_pair = [r / b - 1.0 for r, b in pairs if b > 0]
+        frac = round(float(np.median(per_pair)), 4) if per_pair else None
+        ab["overhead_fraction" + suffix] = frac
+        ab["overhead_fraction_quartiles" + suffix] = ([round(float(q), 4) for q in np.percentile(per_pair, [25, 75])]
+                                                      if per_pair else None)
+        ab["overhead_fraction_pooled" + suffix] = round(rec / base - 1.0, 4) if base > 0 else None
+        ab["met" + suffix] = frac is not None and frac <= RECORDING_TARGET
+        ab["overhead_fraction_segments" + suffix] = [round(x, 4) for x in per_pair]
+        writer = ab["record" + suffix]["writer_cpu_us_per_msg"]
+        ab["writer_fraction" + suffix] = round(writer / base, 4) if writer is not None and base > 0 else None
     return ab
+
+
+def _writer_cpu_s(client: Any) -> float | None:
+    """CPU seconds of the server's recorder writer thread so far (None: not recording)."""
+    stats = server_stats(client)
+    rec = (stats or {}).get("recorder") or {}
+    cpu = rec.get("writer_cpu_s")
+    return float(cpu) if isinstance(cpu, (int, float)) else None
 
 
 # --------------------------------------------------------------------------- report
@@ -670,12 +695,16 @@ def print_report(res: dict[str, Any]) -> None:
     ro = res.get("recording_overhead")
     if ro:
         for suffix, label in (("", "one query per robot"), ("_batch", "batched")):
-            print(f"recording overhead at 11 x 100 Hz, {label}: server CPU "
-                  f"{ro['record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg recording vs "
-                  f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg --no-record: "
-                  f"{100 * ro['overhead_fraction' + suffix]:+.1f} % (target <= {100 * ro['target_max_fraction']:.0f} %: "
-                  f"{'met' if ro['met' + suffix] else 'MISSED'}); per segment pair "
-                  f"{' '.join(f'{100 * x:+.0f}' for x in ro['overhead_fraction_segments' + suffix])} %")
+            q1, q3 = ro["overhead_fraction_quartiles" + suffix] or (math.nan, math.nan)
+            writer = ro["writer_fraction" + suffix]
+            print(f"recording overhead at 11 x 100 Hz, {label}: median over {len(ro['overhead_fraction_segments' + suffix])}"
+                  f" segment pairs {100 * ro['overhead_fraction' + suffix]:+.1f} % (quartiles {100 * q1:+.1f} / "
+                  f"{100 * q3:+.1f} %; target <= {100 * ro['target_max_fraction']:.0f} %: "
+                  f"{'met' if ro['met' + suffix] else 'MISSED'}); totals "
+                  f"{ro['record' + suffix]['server_cpu_us_per_msg']:.0f} vs "
+                  f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg = "
+                  f"{100 * ro['overhead_fraction_pooled' + suffix]:+.1f} %"
+                  + (f"; the writer thread alone {100 * writer:.1f} %" if writer is not None else ""))
     for key, label in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per robot")):
         best = res.get(key)
         if best:
@@ -759,7 +788,7 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
             res["server_process"] = {"pid": srv.pid, "cpu_s_total": round(cpu_seconds(srv.pid), 2)}
             server_client.close()
             srv.stop()
-            rec_seconds, rec_segments = (1.0, 1) if quick else (40.0, 8)
+            rec_seconds, rec_segments = (1.0, 1) if quick else (72.0, 24)  # 24 pairs of 3 s per mode
             say(f"recording overhead: 11 x 100 Hz, recording on vs --no-record, {rec_segments} alternating segments")
             res["recording_overhead"] = recording_overhead(ab_servers, rec_seconds, rec_segments)
         finally:

@@ -72,5 +72,9 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
     assert ro["variants"] == {"no_record": ["--no-record"], "record": []}
     for suffix in ("", "_batch"):
         assert _finite(ro["overhead_fraction" + suffix]) and isinstance(ro["met" + suffix], bool)
+        assert _finite(ro["overhead_fraction_pooled" + suffix]) and len(ro["overhead_fraction_quartiles" + suffix]) == 2
+        # the writer thread's own CPU comes from the recording server's stats; --no-record has none
+        assert ro["record" + suffix]["writer_cpu_us_per_msg"] > 0 and ro["no_record" + suffix]["writer_cpu_us_per_msg"] is None
+        assert 0 < ro["writer_fraction" + suffix] < 1
     m = res["machine"]
     assert m["cpus"] >= 1 and len(m["loadavg"]) == 3

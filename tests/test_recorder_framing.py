@@ -41,6 +41,12 @@ def _as_tuple(s):
             s["label"], s["error"], s["learned"])
 
 
+def _frame(samples, seqs):
+    """frame_samples of these _sample dicts: the worker's tuples, and their channels and log times."""
+    return frame_samples([("r", *_as_tuple(s)[2:]) for s in samples], [s["cid"] for s in samples],
+                         [s["t"] for s in samples], seqs)
+
+
 def test_framed_samples_decode_to_exactly_the_sample_record():
     """Two robot classes in one batch, extreme floats and ints: every framed record is an MCAP
     message record whose body decodes (msgpack) to sample_record's dict, key order, types and float
@@ -55,7 +61,7 @@ def test_framed_samples_decode_to_exactly_the_sample_record():
     samples.append(_sample(rng, 9, 1, 1))
     seqs = [100 + i for i in range(len(samples))]
     got = {}
-    for records, cids, times, offsets in frame_samples([_as_tuple(s) for s in samples], seqs):
+    for records, cids, times, offsets in _frame(samples, seqs):
         assert len(cids) == len(times) == len(offsets)
         ends = list(offsets[1:]) + [len(records)]
         for cid, t, a, b in zip(cids.tolist(), times.tolist(), offsets.tolist(), ends):
@@ -79,9 +85,9 @@ def test_values_outside_the_fixed_layout_are_refused(bad):
     """Whatever the layout cannot hold exactly is refused (the recorder then goes through msgpack
     one by one), never wrapped, truncated or misaligned: one bad sample among good ones suffices."""
     rng = np.random.default_rng(1)
-    good = [_as_tuple(_sample(rng, 1, 6, 3)) for _ in range(3)]
+    good = [_sample(rng, 1, 6, 3) for _ in range(3)]
     with pytest.raises(ValueError):
-        frame_samples(good + [_as_tuple(_sample(rng, 1, 6, 3, **bad))], [1, 2, 3, 4])
+        _frame(good + [_sample(rng, 1, 6, 3, **bad)], [1, 2, 3, 4])
 
 
 def _read(path):

@@ -4,7 +4,7 @@ A sample record is a msgpack map of fixed shape (records.sample_record): three i
 five float vectors and a bool. Building the dict and encoding it costs ~3.5 µs per sample in a
 hot loop and ~20 µs on the server's busy learning thread (measured at 11 robots x 100 Hz), for
 the most frequent record there is (one per robot per measurement). So the learning thread only
-queues the values, and the writer frames them in slices (writer.SLICE): every record of one
+queues the values, and the writer frames them in slices (writer.SAMPLE_SLICE): every record of one
 state/vector length is one row of a packed numpy structured array whose constant bytes (MCAP
 header opcode, msgpack keys and type markers) come from a template row, and whose values are
 assigned column by column.
@@ -17,14 +17,16 @@ own encoding only in that every int is written as uint64 and every array with a 
 from __future__ import annotations
 
 from functools import lru_cache
+from operator import attrgetter
 from typing import Any, Sequence
 
 import numpy as np
 
 from service.recording.mcapfile import MESSAGE_FIXED
 
-PendingSample = tuple
-"""(channel id, log time ns, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned)"""
+QueuedSample = tuple
+"""(robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned): what the
+learning worker hands to McapRecorder.record_samples"""
 HEADER = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"),
                    ("publish_time", "<u8")])
 """The MCAP message record header, packed (31 bytes): the record length excludes opcode and length"""
@@ -82,9 +84,10 @@ def _layout(n_state: int, n_axes: int) -> tuple[np.dtype, bytes]:
     return dtype, template.tobytes()
 
 
-def frame_samples(samples: Sequence[PendingSample],
-                  sequences: Sequence[int]) -> list[tuple[bytes, np.ndarray, np.ndarray, np.ndarray]]:
-    """Frame ``samples`` (with their MCAP ``sequences``, in the same order) as message records.
+def frame_samples(samples: Sequence[QueuedSample], channels: Sequence[int], times: Sequence[int],
+                  sequences: Sequence[int]) -> list[tuple[bytearray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Frame ``samples`` as MCAP message records, with, per sample in the same order, its channel
+    id and sequence (the recorder's own, trusted) and its log time.
 
     Returns, per group of samples that share vector lengths, (the group's records back to back,
     their channel ids, log times, and offsets in the records). Raises ValueError for a sample this
@@ -94,44 +97,66 @@ def frame_samples(samples: Sequence[PendingSample],
         return []
     n = len(samples)
     cols = list(zip(*samples))
-    widths = [set(map(len, cols[k])) for k in range(6, 11)]  # state, delta_v, v_meas, label, error
+    widths = [set(map(len, cols[k])) for k in range(5, 10)]  # state, delta_v, v_meas, label, error
     if all(len(w) == 1 for w in widths) and widths[1] == widths[2] == widths[3] == widths[4]:
         (n_state,), (n_axis,) = widths[0], widths[1]  # one robot class: the usual case
         groups: dict[tuple[int, int], Any] = {(n_state, n_axis): range(n)}
     else:
         groups = {}
         for i, s in enumerate(samples):
-            if not len(s[7]) == len(s[8]) == len(s[9]) == len(s[10]):
+            if not len(s[6]) == len(s[7]) == len(s[8]) == len(s[9]):
                 raise ValueError("sample v_meas, label, error and delta_v differ in length")
-            groups.setdefault((len(s[6]), len(s[7])), []).append(i)
+            groups.setdefault((len(s[5]), len(s[6])), []).append(i)
     out = []
     for (n_state, n_axes), idx in groups.items():
         dtype, template = _layout(n_state, n_axes)
-        group = samples if len(idx) == n else [samples[i] for i in idx]
-        if group is not samples:
-            cols = list(zip(*group))
+        whole = len(idx) == n
+        if not whole:
+            cols = list(zip(*[samples[i] for i in idx]))
+        size = len(idx)
+        cids = np.asarray(channels, dtype=np.int64)
+        seqs = np.asarray(sequences, dtype=np.uint32)
+        if not whole:
+            cids, seqs = cids[idx], seqs[idx]
+        log_times = _unsigned(times if whole else [times[i] for i in idx], np.uint64, "log time")
         # the template repeated (a memcpy), then the values: broadcasting a structured row is ~40x slower
-        rows = np.frombuffer(bytearray(template * len(group)), dtype)
-        cids = _unsigned(cols[0], np.uint16, "channel id")
-        times = _unsigned(cols[1], np.uint64, "log time")
+        records = bytearray(template) * size
+        rows = np.frombuffer(records, dtype)
         rows["channel"] = cids
-        rows["sequence"] = _unsigned(sequences if group is samples else [sequences[i] for i in idx], np.uint32,
-                                     "sequence")
-        rows["log_time"] = times
-        rows["publish_time"] = times
-        rows["n"] = _unsigned(cols[2], np.uint64, "sample n")
-        rows["t_cmd"] = _real(cols[3], "t_cmd")
-        rows["t_meas"] = _real(cols[4], "t_meas")
-        rows["seq"] = _unsigned(cols[5], np.uint64, "sample seq")
+        rows["sequence"] = seqs
+        rows["log_time"] = log_times
+        rows["publish_time"] = log_times
+        rows["n"] = _unsigned(cols[1], np.uint64, "sample n")
+        rows["t_cmd"] = _real(cols[2], "t_cmd")
+        rows["t_meas"] = _real(cols[3], "t_meas")
+        rows["seq"] = _unsigned(cols[4], np.uint64, "sample seq")
         for k, name in enumerate(_VECTORS):
             width = n_state if name == "state" else n_axes
-            values = np.concatenate(cols[6 + k])  # ~30 % faster than np.array(list of arrays)
-            if values.dtype.kind not in "fiu" or values.shape != (len(group) * width,):
-                raise ValueError(f"sample {name}: not vectors of {width} numbers")
-            rows[name]["x"] = values.reshape(len(group), width)
-        rows["learned"] = np.where(np.array(cols[11], dtype=bool), 0xC3, 0xC2)
-        out.append((rows.tobytes(), cids, times, dtype.itemsize * np.arange(len(group), dtype=np.uint64)))
+            rows[name]["x"] = _floats(cols[5 + k], size * width).reshape(size, width)
+        rows["learned"] = np.array(cols[10], dtype=bool).view(np.uint8) + np.uint8(0xC2)  # false, true
+        out.append((records, cids, log_times, dtype.itemsize * np.arange(size, dtype=np.uint64)))
     return out
+
+
+_F64 = {np.dtype(np.float64)}
+_dtype_of = attrgetter("dtype")
+
+
+def _floats(vectors: Sequence[Any], total: int) -> np.ndarray:
+    """A column of vectors (lengths checked by the caller) back to back as float64: their bytes
+    joined when all are float64 arrays (3x faster than np.concatenate; a strided one is not
+    bytes-like: TypeError), else concatenated (ints and narrower floats convert exactly)."""
+    try:
+        if set(map(_dtype_of, vectors)) != _F64:
+            raise TypeError
+        values = np.frombuffer(b"".join(vectors), np.float64)
+    except (AttributeError, TypeError):
+        values = np.concatenate(vectors)
+        if values.dtype.kind not in "fiu":
+            raise ValueError("a sample vector holds something that is not a number") from None
+    if values.shape != (total,):
+        raise ValueError("sample vectors: not the lengths they claim")
+    return values
 
 
 def _unsigned(values: Sequence[Any], dtype: Any, what: str) -> np.ndarray:

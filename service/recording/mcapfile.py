@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from typing import IO, Any
+from typing import IO, Any, Callable
 
 import numpy as np
 
@@ -22,6 +22,8 @@ from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (Channel, ChunkIndex, DataEnd, Footer, Header, Metadata, MetadataIndex, Schema,
                           Statistics, SummaryOffset)
+
+from service.recording._chunk_kernels import message_indexes
 
 try:
     import zstandard
@@ -35,7 +37,6 @@ MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 message's data (record length = 22 + len(data))"""
 MESSAGE_FIXED = 2 + 4 + 8 + 8
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, record length, start, end, uncompressed size, crc, name length
-_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, entries length
 
 
 class McapChunkFile:
@@ -102,24 +103,23 @@ class McapChunkFile:
         self._write_records(channel)
         self._channels[channel_id] = channel
 
-    def add_chunk(self, records: bytes | bytearray, channels: Any, times: Any, offsets: Any) -> None:
+    def add_chunk(self, records: bytes | bytearray, channels: Any, times: Any, offsets: Any,
+                  declare: Callable[[list[int]], None] | None = None) -> None:
         """One chunk: ``records`` = message records back to back (MESSAGE_HEAD + data each), and per
         message, in any order, its channel id, log time and offset in ``records`` (three
         equal-length integer arrays, or anything np.asarray takes). Every channel must be in the
-        file. The message indexes list each channel's messages in the order given."""
-        if not records:
+        file, or be added by ``declare(ids)`` (called with the ids it lacks, before the chunk is
+        written). The message indexes list each channel's messages in the order given."""
+        if len(records) == 0:
             return
-        cids = np.asarray(channels, dtype=np.uint16)
-        order = np.argsort(cids, kind="stable")
-        cids = cids[order]
-        pairs = np.empty((len(cids), 2), dtype="<u8")  # (log time, offset), grouped by channel
-        t = np.asarray(times, dtype=np.uint64)
-        pairs[:, 0] = t[order]
-        pairs[:, 1] = np.asarray(offsets, dtype=np.uint64)[order]
-        cuts = (np.flatnonzero(cids[1:] != cids[:-1]) + 1).tolist()
-        groups = list(zip([0] + cuts, cuts + [len(cids)]))
-        ids = cids[[a for a, _ in groups]].tolist()
+        cids = np.ascontiguousarray(channels, dtype=np.int64)
+        t = np.ascontiguousarray(times, dtype=np.uint64)
+        index, ids_found, sizes, heads = message_indexes(cids, t, np.ascontiguousarray(offsets, dtype=np.uint64))
+        ids = ids_found.tolist()
         missing = [cid for cid in ids if cid not in self._channels]
+        if missing and declare is not None:
+            declare(missing)
+            missing = [cid for cid in ids if cid not in self._channels]
         if missing:
             raise ValueError(f"chunk uses channels {missing} that this file has not declared")
         start, end = int(t.min()), int(t.max())
@@ -132,25 +132,25 @@ class McapChunkFile:
                     + name + struct.pack("<Q", len(data)))
         self._write(data)
         chunk_length = self._pos - chunk_start
-        parts, index_offsets, at = [], {}, self._pos
+        at = self._pos
+        self._write(index)
         counts = self._counts
-        for cid, (a, b) in zip(ids, groups):
-            size = 16 * (b - a)
-            index_offsets[cid] = at
-            parts.append(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + size, cid, size))
-            parts.append(pairs[a:b].tobytes())
-            at += 15 + size
-            counts[cid] = counts.get(cid, 0) + b - a
-        self._write(b"".join(parts))
+        for cid, k in zip(ids, sizes.tolist()):
+            counts[cid] = counts.get(cid, 0) + k
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=start, message_end_time=end, chunk_start_offset=chunk_start, chunk_length=chunk_length,
-            message_index_offsets=index_offsets, message_index_length=self._pos - chunk_length - chunk_start,
+            message_index_offsets=dict(zip(ids, (at + heads).tolist())), message_index_length=len(index),
             compression=self.compression, compressed_size=len(data), uncompressed_size=len(records)))
         if self._messages == 0 or start < self._start:
             self._start = start
         if end > self._end:
             self._end = end
         self._messages += len(cids)
+
+    @property
+    def message_end_time(self) -> int:
+        """The newest log time in the file so far (0 before its first chunk)."""
+        return self._end
 
     @property
     def size(self) -> int:

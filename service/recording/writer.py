@@ -3,9 +3,10 @@
 The producers (the server's threads) only queue what they record: ``record()`` appends the
 message, its channel and its time to a deque (no lock, no encoding, no I/O); ``record_pair()`` does it once
 for a request and its reply; ``record_samples()`` queues learning samples' values as they are.
-One writer thread takes what is queued in slices and frames each slice in bulk (framing.py):
-dict messages are encoded with the schemas codec (msgpack), wire payloads are taken as they are,
-samples are encoded column by column. It keeps the open chunk in memory; a full chunk, and every
+One writer thread takes what is queued in slices and frames each slice in bulk: dict messages
+are encoded with the schemas codec (msgpack), wire payloads are taken as they are, and a slice's
+message records are framed in one compiled pass (_chunk_kernels.py); samples are encoded column
+by column (framing.py). It keeps the open chunk in memory; a full chunk, and every
 ``flush_interval`` the open one, is compressed (zstd, outside the GIL) and written with its
 message indexes to the current MCAP file (one channel per robot and kind, a ``jsonschema`` schema
 per kind), and the file is flushed, so a crashed process loses at most the last interval. Files
@@ -41,7 +42,8 @@ import numpy as np
 from service.recording import codec_bridge
 from service.recording.framing import frame_samples
 from service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
-from service.recording.mcapfile import COMPRESSIONS, MESSAGE_FIXED, MESSAGE_HEAD, McapChunkFile
+from service.recording._chunk_kernels import MESSAGE_HEAD_SIZE, frame_messages, give_back_sequences, take_sequences
+from service.recording.mcapfile import COMPRESSIONS, McapChunkFile
 from service.recording.records import sample_record_of
 
 MESSAGE_ENCODING = "msgpack"
@@ -50,7 +52,7 @@ LIBRARY = "ffcomp-recorder"
 # zstd level of the live log: level 1 compresses our chunks ~30 % faster than mcap's default 3 for
 # ~3 % larger files (measured on an SSL-load log: 116 against 158 µs per 44 KB chunk, ratio 3.28 against 3.38)
 ZSTD_LEVEL = 1
-SLICE = 64  # records framed per step of the writer, which yields the GIL between steps (p99 of predict)
+SLICE = 128  # records framed per step of the writer, which yields the GIL between steps (p99 of predict)
 SAMPLE_SLICE = 128  # samples framed per step: one call per flush at the SSL load (each call costs ~100 µs fixed)
 WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
 
@@ -58,12 +60,13 @@ EventSink = Callable[[dict[str, Any]], None]
 
 
 class _Channel:
-    """A (kind, robot) stream: its channel id for the recorder's life and its last sequence."""
+    """A (kind, robot) stream: its channel id for the recorder's life (its last sequence is the
+    writer's ``_sequences[id]``)."""
 
-    __slots__ = ("id", "kind", "robot", "seq")
+    __slots__ = ("id", "kind", "robot")
 
     def __init__(self, cid: int, kind: str, robot: str | None) -> None:
-        self.id, self.kind, self.robot, self.seq = cid, kind, robot, 0
+        self.id, self.kind, self.robot = cid, kind, robot
 
 
 class _Chunk:
@@ -143,12 +146,13 @@ class McapRecorder:
 
         # Producer side: deque.append/popleft are atomic under the GIL; the length checks before
         # the appends can overshoot queue_size by at most the number of producer threads.
-        self._queue: deque[tuple] = deque()  # (channel, message, t) or (channel, message, t, channel2, message2)
-        self._samples: deque[tuple] = deque()  # (channel id, t, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned)
+        self._queue: deque[tuple] = deque()  # (channel, message, t), or twice that from record_pair
+        self._samples: deque[Any] = deque()  # a batch's log time, then its samples (tuples: framing.QueuedSample)
         # Channels: registered by the first producer that records one (under the lock), then read
         # lock-free; a channel's sequence is the writer thread's alone.
         self._lock = threading.Lock()
         self._channels: dict[tuple[str, str | None], _Channel] = {}
+        self._sample_channels: dict[str, _Channel] = {}  # robot -> its "sample" channel
         self._by_id: list[_Channel] = []
         self._schema_ids: dict[str, int] = {}
         self._drop_lock = threading.Lock()
@@ -158,6 +162,8 @@ class McapRecorder:
 
         # Writer-thread state (read by stats() without a lock: plain ints/strs, torn reads harmless).
         self._chunk = _Chunk()
+        self._sequences = np.zeros(0x10000, dtype=np.uint32)  # per channel id, its last sequence (MCAP: 32-bit)
+        self._sample_time: Any = 0  # log time of the samples being taken off the queue
         self._encode = codec_bridge.record_encoder()
         self._written = 0  # handed to the OS (file flushed)
         self._pending = 0  # added to the current file since its last successful flush
@@ -216,28 +222,27 @@ class McapRecorder:
         if len(q) + len(self._samples) + 1 >= self.queue_size or self._closed:
             self._drop(2)
             return
-        q.append((ch, request, log_time_ns, ch2, reply))
+        q.append((ch, request, log_time_ns, ch2, reply, log_time_ns))
         if len(q) >= WAKE_AT:
             self._wake.set()
 
     def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
         """record("sample", robot, sample_record(n, ...), log_time_ns) for each (robot, n, t_cmd,
         t_meas, seq, state, delta_v, v_meas, label, error, learned) of ``samples``, from the values
-        as they are (framing.py encodes them in bulk). The arrays must not change afterwards (the
-        learning worker's are fresh per sample)."""
+        as they are (framing.py encodes them in bulk). The tuples and arrays must not change
+        afterwards (the learning worker's are fresh per sample)."""
         q = self._samples
         if len(q) + len(self._queue) + len(samples) > self.queue_size or self._closed:
             self._drop(len(samples))
             return
-        channels = self._channels
-        ids = []
+        channels = self._sample_channels
         for s in samples:  # every channel first: a bad robot id refuses the whole batch, queues none of it
-            ch = channels.get(("sample", s[0]))
-            if ch is None:
-                ch = self._channel("sample", s[0])
-            ids.append(ch.id)
-        for cid, s in zip(ids, samples):
-            q.append((cid, log_time_ns, *s[1:]))
+            if type(s) is not tuple:  # the writer tells samples from log times by it
+                raise TypeError(f"a sample is a tuple, got {type(s).__name__}")
+            if s[0] not in channels:
+                self._channel("sample", s[0])
+        # the batch's log time, then its samples, in one extend (atomic: nothing gets in between)
+        q.extend((log_time_ns, *samples))
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -311,6 +316,8 @@ class McapRecorder:
                 self._by_id.append(ch)  # before the dict: whoever finds it there finds it here too
                 self._schema_ids.setdefault(kind, len(self._schema_ids) + 1)
                 self._channels[(kind, robot)] = ch
+                if kind == "sample":
+                    self._sample_channels[robot] = ch  # type: ignore[index]
             return ch
 
     def _drop(self, n: int = 1) -> None:
@@ -379,81 +386,113 @@ class McapRecorder:
         samples are counted before the records, so no sample is framed before a record that was
         queued ahead of it."""
         n_samples = len(self._samples)  # first: every record queued before these samples is counted next
-        steps = [(self._queue, self._frame_slice, len(self._queue), SLICE),
-                 (self._samples, self._frame_sample_slice, n_samples, SAMPLE_SLICE)]
-        for q, frame, left, size in steps:
-            while left > 0:
-                frame(q, min(left, size))
-                left -= size
-                if self._chunk.size >= self.chunk_size:
-                    self._write_open_chunk()
-                time.sleep(0)  # a predict waiting for the GIL gets it now, not after the switch interval
+        left = len(self._queue)
+        while left > 0:
+            n = min(left, SLICE)
+            self._frame_slice(self._queue, n)
+            left -= n
+            self._end_step()
+        left = n_samples
+        while left > 0:
+            left -= self._frame_sample_slice(self._samples, left)
+            self._end_step()
+
+    def _end_step(self) -> None:
+        if self._chunk.size >= self.chunk_size:
+            self._write_open_chunk()
+        time.sleep(0)  # a predict waiting for the GIL gets it now, not after the switch interval
 
     def _frame_slice(self, q: deque, n: int) -> None:
-        """The next ``n`` queued records into the open chunk: encoded if need be, framed with one
-        struct.pack each (faster than numpy below a few hundred records)."""
-        parts: list[bytes] = []
+        """The next ``n`` queued records into the open chunk: dicts encoded, wire payloads as
+        they are, then all framed in one compiled pass."""
+        datas: list[bytes] = []
         cids: list[int] = []
-        times: list[int] = []
-        offsets: list[int] = []
-        offset = 0
-        encode, head, popleft = self._encode, MESSAGE_HEAD.pack, q.popleft
+        times: list[Any] = []
+        popleft = q.popleft
         for _ in range(n):
             e = popleft()
-            t = e[2]
-            for ch, message in ((e[0], e[1]), (e[3], e[4])) if len(e) == 5 else ((e[0], e[1]),):
-                if type(message) is bytes:
-                    data = message
-                else:
-                    try:
-                        data = encode(message)
-                    except Exception as exc:  # a server bug: count it, go on
-                        self._encode_error(f"cannot encode {ch.kind} for {ch.robot}: {exc}")
-                        continue
-                seq = (ch.seq + 1) & 0xFFFFFFFF  # MCAP sequences are 32-bit
-                try:
-                    parts.append(head(0x05, MESSAGE_FIXED + len(data), ch.id, seq, t, t))
-                except Exception:  # struct.error, TypeError: a log time that is not a uint64
-                    self._encode_error(f"bad log time {t!r} for {ch.kind} of {ch.robot}")
-                    continue
-                ch.seq = seq
-                parts.append(data)
-                cids.append(ch.id)
-                times.append(t)
-                offsets.append(offset)
-                offset += 31 + len(data)
-        if parts:
-            self._chunk.add(b"".join(parts), np.array(cids, dtype=np.uint16), np.array(times, dtype=np.uint64),
-                            np.array(offsets, dtype=np.uint64))
+            for k in range(0, len(e), 3):  # (channel, message, log time), once or twice (record_pair)
+                ch, message = e[k], e[k + 1]
+                if type(message) is not bytes:
+                    message = self._encoded(ch, message)
+                if message is not None:
+                    datas.append(message)
+                    cids.append(ch.id)
+                    times.append(e[k + 2])
+        if datas:
+            self._add_messages(datas, cids, times)
 
-    def _frame_sample_slice(self, q: deque, n: int) -> None:
-        """The next ``n`` queued samples into the open chunk, framed in bulk; the channels'
-        sequences advance only if that succeeds (else the samples go as records, one by one)."""
-        batch, seqs = [], []
-        seq_of: dict[int, int] = {}  # channel id -> its last sequence in this batch
-        by_id, popleft = self._by_id, q.popleft
-        for _ in range(n):
-            s = popleft()
-            cid = s[0]
-            seq = seq_of[cid] = (seq_of.get(cid, by_id[cid - 1].seq) + 1) & 0xFFFFFFFF
-            batch.append(s)
-            seqs.append(seq)
+    def _encoded(self, ch: _Channel, message: Any) -> bytes | None:
         try:
-            groups = frame_samples(batch, seqs)
+            return self._encode(message)
+        except Exception as exc:  # a server bug: count it, go on
+            self._encode_error(f"cannot encode {ch.kind} for {ch.robot}: {exc}")
+            return None
+
+    def _add_messages(self, datas: list[bytes], cids: list[int], times: list[Any]) -> None:
+        """Messages (encoded) into the open chunk, with their channels' next sequences."""
+        try:
+            if set(map(type, times)) != {int}:  # numpy would truncate a float
+                raise OverflowError
+            log_times = np.array(times, dtype=np.uint64)
+        except OverflowError:  # a log time that is not a uint64: count the message, keep the rest
+            keep = [i for i, t in enumerate(times) if type(t) is int and 0 <= t < 2**64]
+            for i in sorted(set(range(len(times))) - set(keep)):
+                ch = self._by_id[cids[i] - 1]
+                self._encode_error(f"bad log time {times[i]!r} for {ch.kind} of {ch.robot}")
+            datas, cids = [datas[i] for i in keep], [cids[i] for i in keep]
+            log_times = np.array([times[i] for i in keep], dtype=np.uint64)
+            if not keep:
+                return
+        data = b"".join(datas)
+        channels = np.array(cids, dtype=np.int64)
+        records = np.empty(len(data) + MESSAGE_HEAD_SIZE * len(datas), dtype=np.uint8)
+        offsets = np.empty(len(datas), dtype=np.uint64)
+        frame_messages(np.frombuffer(data, np.uint8), np.fromiter(map(len, datas), np.int64, len(datas)), channels,
+                       log_times, self._sequences, records, offsets)
+        self._chunk.add(records, channels, log_times, offsets)
+
+    def _frame_sample_slice(self, q: deque, n: int) -> int:
+        """Of the next ``n`` queued entries (batch log times and samples), those up to the
+        SAMPLE_SLICE-th sample into the open chunk, the samples framed in bulk (if that fails, as
+        records, one by one). Returns how many entries it took."""
+        batch: list[tuple] = []
+        cids: list[int] = []
+        times: list[Any] = []
+        t = self._sample_time  # a slice may start inside a batch
+        channel_of, popleft = self._sample_channels, q.popleft
+        taken = 0
+        while taken < n and len(batch) < SAMPLE_SLICE:
+            s = popleft()
+            taken += 1
+            if type(s) is not tuple:  # a batch's log time (record_samples)
+                t = s
+                continue
+            batch.append(s)
+            cids.append(channel_of[s[0]].id)
+            times.append(t)
+        self._sample_time = t
+        if not batch:
+            return taken
+        channels = np.array(cids, dtype=np.int64)
+        sequences = np.empty(len(batch), dtype=np.uint32)
+        take_sequences(channels, self._sequences, sequences)
+        try:
+            groups = frame_samples(batch, channels, times, sequences)
         except Exception:  # a value outside the fixed layout (not seen from the server): through msgpack
-            self._frame_samples_as_records(batch)
-            return
-        for cid, seq in seq_of.items():
-            by_id[cid - 1].seq = seq
+            give_back_sequences(channels, sequences, self._sequences)
+            self._frame_samples_as_records(batch, cids, times)
+            return taken
         for group in groups:
             self._chunk.add(*group)
+        return taken
 
-    def _frame_samples_as_records(self, batch: list[tuple]) -> None:
+    def _frame_samples_as_records(self, batch: list[tuple], cids: list[int], times: list[Any]) -> None:
         records: deque = deque()
-        for s in batch:
-            ch = self._by_id[s[0] - 1]
+        for s, cid, t in zip(batch, cids, times):
+            ch = self._by_id[cid - 1]
             try:
-                records.append((ch, sample_record_of(s[2:]), s[1]))
+                records.append((ch, sample_record_of(s[1:]), t))
             except Exception as exc:
                 self._encode_error(f"cannot encode sample for {ch.robot}: {exc}")
         self._frame_slice(records, len(records))
@@ -473,18 +512,18 @@ class McapRecorder:
             if self._mcap is None and not self._open():
                 self._dropped_io += chunk.count
                 return
-            self._declare(np.unique(cids).tolist())
-            self._mcap.add_chunk(b"".join(chunk.parts), cids, times, offsets)  # type: ignore[union-attr]
+            self._mcap.add_chunk(b"".join(chunk.parts), cids, times, offsets,  # type: ignore[union-attr]
+                                 declare=self._declare)
         except Exception as exc:  # OSError (disk full, I/O), or a compressor error: the file is done for
             self._pending += chunk.count
             self._fail(exc)
             return
         self._pending += chunk.count
-        end = int(times.max())
+        end = self._mcap.message_end_time  # type: ignore[union-attr]
         if end > self._last_log_time_ns:
             self._last_log_time_ns = end
 
-    def _declare(self, channel_ids: Any) -> None:
+    def _declare(self, channel_ids: list[int]) -> None:
         """Schema and channel records of the chunk's channels that this file has not declared yet."""
         f = self._mcap
         assert f is not None
