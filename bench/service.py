@@ -610,9 +610,10 @@ def recording_overhead(servers: dict[str, Service], seconds: float, segments: in
     """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
     fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS).
 
-    The figure is the median over segment pairs (each pair: the two variants back to back, ABBA)
-    of the pair's ratio: on a shared machine a slow spell moves single segments by +-15 %, and the
-    median is what such a spell does not move. The ratio of the totals is reported beside it."""
+    Two estimates of the same ratio: the median over segment pairs (each pair: the two variants
+    back to back, ABBA) of the pair's ratio, which a slow spell of the shared machine (+-15 % on
+    single segments) does not move, and the ratio of the totals, which counts every segment's cost
+    (a rare burst too). The target is met only if both are within it."""
     ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
     ab["target_max_fraction"] = RECORDING_TARGET
     for suffix in ("", "_batch"):
@@ -624,8 +625,9 @@ def recording_overhead(servers: dict[str, Service], seconds: float, segments: in
         ab["overhead_fraction" + suffix] = frac
         ab["overhead_fraction_quartiles" + suffix] = ([round(float(q), 4) for q in np.percentile(per_pair, [25, 75])]
                                                       if per_pair else None)
-        ab["overhead_fraction_pooled" + suffix] = round(rec / base - 1.0, 4) if base > 0 else None
-        ab["met" + suffix] = frac is not None and frac <= RECORDING_TARGET
+        pooled = round(rec / base - 1.0, 4) if base > 0 else None
+        ab["overhead_fraction_pooled" + suffix] = pooled
+        ab["met" + suffix] = frac is not None and pooled is not None and max(frac, pooled) <= RECORDING_TARGET
         ab["overhead_fraction_segments" + suffix] = [round(x, 4) for x in per_pair]
         writer = ab["record" + suffix]["writer_cpu_us_per_msg"]
         ab["writer_fraction" + suffix] = round(writer / base, 4) if writer is not None and base > 0 else None
@@ -699,11 +701,10 @@ def print_report(res: dict[str, Any]) -> None:
             writer = ro["writer_fraction" + suffix]
             print(f"recording overhead at 11 x 100 Hz, {label}: median over {len(ro['overhead_fraction_segments' + suffix])}"
                   f" segment pairs {100 * ro['overhead_fraction' + suffix]:+.1f} % (quartiles {100 * q1:+.1f} / "
-                  f"{100 * q3:+.1f} %; target <= {100 * ro['target_max_fraction']:.0f} %: "
-                  f"{'met' if ro['met' + suffix] else 'MISSED'}); totals "
-                  f"{ro['record' + suffix]['server_cpu_us_per_msg']:.0f} vs "
+                  f"{100 * q3:+.1f} %); totals {ro['record' + suffix]['server_cpu_us_per_msg']:.0f} vs "
                   f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg = "
-                  f"{100 * ro['overhead_fraction_pooled' + suffix]:+.1f} %"
+                  f"{100 * ro['overhead_fraction_pooled' + suffix]:+.1f} % (target <= "
+                  f"{100 * ro['target_max_fraction']:.0f} % for both: {'met' if ro['met' + suffix] else 'MISSED'})"
                   + (f"; the writer thread alone {100 * writer:.1f} %" if writer is not None else ""))
     for key, label in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per robot")):
         best = res.get(key)

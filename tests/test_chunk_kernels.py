@@ -101,7 +101,7 @@ def test_the_kernels_refuse_what_would_write_out_of_bounds():
 
 def test_a_record_with_a_log_time_that_is_not_a_uint64_is_counted_and_its_neighbours_written(tmp_path):
     rec = McapRecorder(tmp_path, flush_interval=0.01)
-    for i, t in enumerate([10, 1.5, 11, -1, 2**64, True, 12]):
+    for i, t in enumerate([10, 1.5, 11, -1, 2**64, True, np.uint64(12)]):  # a numpy int is a time too
         rec.record("event", None, {"v": 1, "event": f"e{i}"}, t)
     rec.close()
     st = rec.stats()
@@ -110,3 +110,17 @@ def test_a_record_with_a_log_time_that_is_not_a_uint64_is_counted_and_its_neighb
     assert events == ["e0", "e2", "e6", "drop"]
     seqs = [r.sequence for r in LogSet.of([tmp_path]).records()]
     assert seqs == [1, 2, 3, 4]  # a refused record takes no sequence number
+
+
+def test_record_samples_refuses_a_log_time_that_is_not_an_int_and_queues_nothing_for_no_samples(tmp_path):
+    rec = McapRecorder(tmp_path, flush_interval=0.01)
+    sample = ("r1", 1, 0.5, 0.6, 1, np.zeros(6), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), True)
+    with pytest.raises(TypeError):  # the queue tells a batch's log time from its samples by type
+        rec.record_samples([sample], (5,))
+    with pytest.raises(TypeError):
+        rec.record_samples([list(sample)], 5)
+    rec.record_samples([], 6)
+    assert rec.stats()["queued"] == 0
+    rec.record_samples([sample], 7)
+    rec.close()
+    assert [(r.kind, r.log_time_ns) for r in LogSet.of([tmp_path]).records()] == [("sample", 7)]

@@ -43,11 +43,15 @@ def frame_messages(data, lengths, channels, times, sequences, out, offsets):
     m = lengths.shape[0]
     if channels.shape[0] != m or times.shape[0] != m or offsets.shape[0] != m:
         raise ValueError("frame_messages: lengths, channels, times and offsets differ in length")
-    if lengths.sum() != data.shape[0] or out.shape[0] != data.shape[0] + MESSAGE_HEAD_SIZE * m:
+    total = 0
+    for i in range(m):  # a running total that never exceeds data (a plain sum of int64 could wrap)
+        if lengths[i] < 0 or lengths[i] > data.shape[0] - total:
+            raise ValueError("frame_messages: a negative length, or lengths beyond data")
+        total += lengths[i]
+        if not 0 <= channels[i] < sequences.shape[0]:
+            raise ValueError("frame_messages: a channel without a sequence")
+    if total != data.shape[0] or out.shape[0] != data.shape[0] + MESSAGE_HEAD_SIZE * m:
         raise ValueError("frame_messages: data or out does not match the lengths")
-    for i in range(m):
-        if lengths[i] < 0 or not 0 <= channels[i] < sequences.shape[0]:
-            raise ValueError("frame_messages: a negative length or a channel without a sequence")
     src = 0
     at = 0
     for i in range(m):

@@ -138,8 +138,8 @@ def frame_samples(samples: Sequence[QueuedSample], channels: Sequence[int], time
     return out
 
 
-_F64 = {np.dtype(np.float64)}
-_dtype_of = attrgetter("dtype")
+_F64_VECTOR = {(np.dtype(np.float64), 1)}
+_dtype_and_ndim = attrgetter("dtype", "ndim")
 
 
 def _floats(vectors: Sequence[Any], total: int) -> np.ndarray:
@@ -147,7 +147,7 @@ def _floats(vectors: Sequence[Any], total: int) -> np.ndarray:
     joined when all are float64 arrays (3x faster than np.concatenate; a strided one is not
     bytes-like: TypeError), else concatenated (ints and narrower floats convert exactly)."""
     try:
-        if set(map(_dtype_of, vectors)) != _F64:
+        if set(map(_dtype_and_ndim, vectors)) != _F64_VECTOR:  # 1-D float64 arrays only (as the fallback)
             raise TypeError
         values = np.frombuffer(b"".join(vectors), np.float64)
     except (AttributeError, TypeError):
@@ -164,6 +164,8 @@ def _unsigned(values: Sequence[Any], dtype: Any, what: str) -> np.ndarray:
     wrapped negative, a truncated float or a None; numpy's own inference turns big ints into floats)."""
     if set(map(type, values)) != {int}:
         raise ValueError(f"a {what} is not an int")
+    if min(values) < 0:  # numpy < 2 wraps a negative int into the unsigned type
+        raise ValueError(f"a {what} is negative")
     try:
         return np.array(values, dtype=dtype)
     except OverflowError:

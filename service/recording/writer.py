@@ -19,7 +19,8 @@ in the server at 11 robots x 100 Hz); queued as values and framed in bulk on the
 whole recording costs the server about half what taking every record off a queue and encoding and
 framing it one at a time on the writer thread did (``ffcomp bench service``, ``recording_overhead``).
 
-When more than ``queue_size`` records wait (disk too slow) or a write fails (disk full, I/O
+When more than ``queue_size`` entries wait (records; a batch of samples counts one more for its
+log time; disk too slow) or a write fails (disk full, I/O
 error), messages are dropped and counted, never waited for; the first drop of a streak is reported
 through ``on_event`` and, once writing works again, as a ``drop`` event in the log itself. After a
 write error the broken file is abandoned (its complete chunks stay readable) and a new file is
@@ -29,6 +30,7 @@ reader sees the hole a lost chunk leaves.
 from __future__ import annotations
 
 import io
+import operator
 import os
 import threading
 import time
@@ -57,6 +59,20 @@ SAMPLE_SLICE = 128  # samples framed per step: one call per flush at the SSL loa
 WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
 
 EventSink = Callable[[dict[str, Any]], None]
+
+
+_U64_MAX = 2**64 - 1
+
+
+def _uint64(t: Any) -> int | None:
+    """``t`` as a log time (an int, numpy's too, in 0 .. 2**64 - 1), or None (a bool is no time)."""
+    if isinstance(t, bool):
+        return None
+    try:
+        t = operator.index(t)
+    except TypeError:
+        return None
+    return t if 0 <= t <= _U64_MAX else None
 
 
 class _Channel:
@@ -144,8 +160,9 @@ class McapRecorder:
         self.session = uuid.uuid4().hex[:8]
         self._on_event = on_event
 
-        # Producer side: deque.append/popleft are atomic under the GIL; the length checks before
-        # the appends can overshoot queue_size by at most the number of producer threads.
+        # Producer side: deque.append/extend/popleft are atomic under the GIL; the length checks
+        # before them can overshoot queue_size by at most one call per producer thread. A batch of
+        # samples takes one entry more than it has samples (its log time), and counts so.
         self._queue: deque[tuple] = deque()  # (channel, message, t), or twice that from record_pair
         self._samples: deque[Any] = deque()  # a batch's log time, then its samples (tuples: framing.QueuedSample)
         # Channels: registered by the first producer that records one (under the lock), then read
@@ -231,8 +248,12 @@ class McapRecorder:
         t_meas, seq, state, delta_v, v_meas, label, error, learned) of ``samples``, from the values
         as they are (framing.py encodes them in bulk). The tuples and arrays must not change
         afterwards (the learning worker's are fresh per sample)."""
+        if type(log_time_ns) is not int:  # the writer tells a batch's log time from its samples by type
+            raise TypeError(f"log_time_ns must be an int, got {type(log_time_ns).__name__}")
+        if not samples:
+            return
         q = self._samples
-        if len(q) + len(self._queue) + len(samples) > self.queue_size or self._closed:
+        if len(q) + len(self._queue) + len(samples) + 1 > self.queue_size or self._closed:
             self._drop(len(samples))
             return
         channels = self._sample_channels
@@ -351,6 +372,7 @@ class McapRecorder:
                 self._dropping = True
             finally:
                 self._busy = False
+                self._cpu_s = time.thread_time() - cpu0
             if flush:
                 next_flush = now + self.flush_interval
             if stopping and not self._queue and not self._samples:
@@ -431,19 +453,17 @@ class McapRecorder:
 
     def _add_messages(self, datas: list[bytes], cids: list[int], times: list[Any]) -> None:
         """Messages (encoded) into the open chunk, with their channels' next sequences."""
-        try:
-            if set(map(type, times)) != {int}:  # numpy would truncate a float
-                raise OverflowError
+        if set(map(type, times)) == {int} and min(times) >= 0 and max(times) <= _U64_MAX:
             log_times = np.array(times, dtype=np.uint64)
-        except OverflowError:  # a log time that is not a uint64: count the message, keep the rest
-            keep = [i for i, t in enumerate(times) if type(t) is int and 0 <= t < 2**64]
+        else:  # a log time that is not a uint64 (checked here: numpy < 2 wraps negatives): count it, keep the rest
+            keep = [i for i, t in enumerate(times) if _uint64(t) is not None]
             for i in sorted(set(range(len(times))) - set(keep)):
                 ch = self._by_id[cids[i] - 1]
                 self._encode_error(f"bad log time {times[i]!r} for {ch.kind} of {ch.robot}")
-            datas, cids = [datas[i] for i in keep], [cids[i] for i in keep]
-            log_times = np.array([times[i] for i in keep], dtype=np.uint64)
             if not keep:
                 return
+            datas, cids = [datas[i] for i in keep], [cids[i] for i in keep]
+            log_times = np.array([_uint64(times[i]) for i in keep], dtype=np.uint64)
         data = b"".join(datas)
         channels = np.array(cids, dtype=np.int64)
         records = np.empty(len(data) + MESSAGE_HEAD_SIZE * len(datas), dtype=np.uint8)
