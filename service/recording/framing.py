@@ -138,8 +138,8 @@ def frame_samples(samples: Sequence[QueuedSample], channels: Sequence[int], time
     return out
 
 
-_F64_VECTOR = {(np.dtype(np.float64), 1)}
-_dtype_and_ndim = attrgetter("dtype", "ndim")
+_F64 = {np.dtype(np.float64)}
+_dtype_of = attrgetter("dtype")
 
 
 def _floats(vectors: Sequence[Any], total: int) -> np.ndarray:
@@ -147,7 +147,7 @@ def _floats(vectors: Sequence[Any], total: int) -> np.ndarray:
     joined when all are float64 arrays (3x faster than np.concatenate; a strided one is not
     bytes-like: TypeError), else concatenated (ints and narrower floats convert exactly)."""
     try:
-        if set(map(_dtype_and_ndim, vectors)) != _F64_VECTOR:  # 1-D float64 arrays only (as the fallback)
+        if set(map(_dtype_of, vectors)) != _F64:
             raise TypeError
         values = np.frombuffer(b"".join(vectors), np.float64)
     except (AttributeError, TypeError):

@@ -163,7 +163,7 @@ class McapRecorder:
         # Producer side: deque.append/extend/popleft are atomic under the GIL; the length checks
         # before them can overshoot queue_size by at most one call per producer thread. A batch of
         # samples takes one entry more than it has samples (its log time), and counts so.
-        self._queue: deque[tuple] = deque()  # (channel, message, t), or twice that from record_pair
+        self._queue: deque[tuple] = deque()  # (channel, message, log time)
         self._samples: deque[Any] = deque()  # a batch's log time, then its samples (tuples: framing.QueuedSample)
         # Channels: registered by the first producer that records one (under the lock), then read
         # lock-free; a channel's sequence is the writer thread's alone.
@@ -239,7 +239,7 @@ class McapRecorder:
         if len(q) + len(self._samples) + 1 >= self.queue_size or self._closed:
             self._drop(2)
             return
-        q.append((ch, request, log_time_ns, ch2, reply, log_time_ns))
+        q.extend(((ch, request, log_time_ns), (ch2, reply, log_time_ns)))  # atomic: the pair stays whole
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -432,15 +432,13 @@ class McapRecorder:
         times: list[Any] = []
         popleft = q.popleft
         for _ in range(n):
-            e = popleft()
-            for k in range(0, len(e), 3):  # (channel, message, log time), once or twice (record_pair)
-                ch, message = e[k], e[k + 1]
-                if type(message) is not bytes:
-                    message = self._encoded(ch, message)
-                if message is not None:
-                    datas.append(message)
-                    cids.append(ch.id)
-                    times.append(e[k + 2])
+            ch, message, t = popleft()
+            if type(message) is not bytes:
+                message = self._encoded(ch, message)
+            if message is not None:
+                datas.append(message)
+                cids.append(ch.id)
+                times.append(t)
         if datas:
             self._add_messages(datas, cids, times)
 
