@@ -36,7 +36,7 @@ def _put(out, at, value, size):
 
 @njit(types.void(_BYTES_IN, _I64, _I64, _U64, _U32, _BYTES, _U64), cache=True, nogil=True)
 def frame_messages(data, lengths, channels, times, sequences, out, offsets):
-    """MCAP message records into ``out`` (sized sum(lengths) + 31 per message): message i is
+    """MCAP message records into ``out`` (sized sum(lengths) + MESSAGE_HEAD_SIZE each): message i is
     ``data``'s next ``lengths[i]`` bytes, on channel ``channels[i]`` at log (and publish) time
     ``times[i]``, with the channel's next sequence (``sequences[channel]``, advanced here, 32-bit);
     its offset in ``out`` goes to ``offsets[i]``."""
@@ -61,15 +61,15 @@ def frame_messages(data, lengths, channels, times, sequences, out, offsets):
         sequences[c] = seq
         offsets[i] = at
         out[at] = MESSAGE_OPCODE
-        _put(out, at + 1, 22 + n, 8)
+        _put(out, at + 1, MESSAGE_HEAD_SIZE - 9 + n, 8)  # the record length excludes opcode and itself
         _put(out, at + 9, c, 2)
         _put(out, at + 11, seq, 4)
         _put(out, at + 15, times[i], 8)
         _put(out, at + 23, times[i], 8)
         for k in range(n):  # an explicit loop: numba's slice assignment is ~10x slower here
-            out[at + 31 + k] = data[src + k]
+            out[at + MESSAGE_HEAD_SIZE + k] = data[src + k]
         src += n
-        at += 31 + n
+        at += MESSAGE_HEAD_SIZE + n
 
 
 @njit(cache=True, nogil=True, inline="always")
