@@ -10,7 +10,7 @@ COPY sim sim
 COPY bench bench
 RUN pip install --no-cache-dir . \
     # Compile the numba kernels once at build time so the first predict is fast.
-    && python -c "import service.learners as L; [L.make(n, 6, 3).predict([0]*6) for n in ('lwpr','rls','sogp')]"
+    && python -c "import ffcomp.service.learners as L; [L.make(n, 6, 3).predict([0]*6) for n in ('lwpr','rls','sogp')]"
 VOLUME ["/data"]
 EXPOSE 7447/tcp
 ENTRYPOINT ["ffcomp"]

@@ -5,8 +5,8 @@ import importlib
 import sys
 
 BENCHES = {
-    "learners": "bench.learners:main",
-    "service": "bench.service:main",
+    "learners": "ffcomp.bench.learners:main",
+    "service": "ffcomp.bench.service:main",
 }
 
 

@@ -39,7 +39,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.learners import REGISTRY, Learner, learner_class, make
+from ffcomp.service.learners import REGISTRY, Learner, learner_class, make
 
 NORM_IN = (0.5, 0.5, 1.0, 0.25, 0.25, 1.0)
 

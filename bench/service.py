@@ -125,7 +125,6 @@ class Service:
         self.port, self.prefix, self.name = port, prefix, name
         self.endpoint = f"tcp/127.0.0.1:{port}"
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH", "")]))
         fd, log_name = tempfile.mkstemp(prefix=f"ffcomp-bench-{name}-", suffix=".log")
         self.log_path = Path(log_name)
         with os.fdopen(fd, "wb") as log_file:
@@ -178,12 +177,12 @@ def start_server(fleet_file: Path, extra_args: Sequence[str] = (), name: str = "
 
 def start_echo() -> Service:
     port = free_port()
-    argv = [sys.executable, "-m", "bench.service_echo", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_ECHO]
+    argv = [sys.executable, "-m", "ffcomp.bench.service_echo", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_ECHO]
     return Service(argv, port, PREFIX_ECHO, "echo")
 
 
 def open_client(service: Service, timeout: float = WINDOW, ready_timeout: float = 120.0) -> Any:
-    from clients import CompensationClient
+    from ffcomp.clients import CompensationClient
 
     # backoff_after=0: every tick is measured, none skipped by the client's back-off
     client = CompensationClient(service.endpoint, service.prefix, timeout=timeout, backoff_after=0)
@@ -322,7 +321,7 @@ def qos_probe(echo: Service, rounds: int, burst_every: int = 8, burst_robots: in
     """Predict against the echo with express on and off (both at priority INTERACTIVE_HIGH), interleaved
     in shuffled order: single predicts, and every ``burst_every`` rounds a pipelined burst of
     ``burst_robots`` predicts (as the fleet load sends them). Evidence for the client's default."""
-    from clients import CompensationClient
+    from ffcomp.clients import CompensationClient
 
     configs = {"express": True, "no_express": False}
     clients = {name: CompensationClient(echo.endpoint, echo.prefix, timeout=WINDOW, express=ex, backoff_after=0)
@@ -439,7 +438,7 @@ def _server_counters(client: Any, robot_ids: Sequence[str]) -> dict[str, int]:
 
 def server_stats(client: Any) -> dict[str, Any] | None:
     """The server's own stats (``<prefix>/server/<id>/stats``: handler times, learning queue), if it has them."""
-    from schemas import codec
+    from ffcomp.schemas import codec
 
     try:
         tokens = [str(r.ok.key_expr) for r in client.session.liveliness().get(f"{client.prefix}/server/*", timeout=2.0)

@@ -18,7 +18,7 @@ import signal
 import sys
 import threading
 
-from schemas import codec, keys, zconf
+from ffcomp.schemas import codec, keys, zconf
 
 def _zero_reply(req: dict) -> bytes:
     """A valid PredictReply with zero compensation (v_cmd = v_des), encoded as the server encodes."""

@@ -1,10 +1,10 @@
 """The Python client a team AI imports, and the admin command-line tools.
 
-    from clients import CompensationClient
+    from ffcomp.clients import CompensationClient
     client = CompensationClient("tcp/127.0.0.1:7447")
     r = client.robot("ssl-3").predict([0.5, 0.0, 0.0])
 """
-from clients.client import (
+from ffcomp.clients.client import (
     DEFAULT_TIMEOUT,
     CompensationClient,
     Fallback,
@@ -13,7 +13,7 @@ from clients.client import (
     RobotClient,
     RobotStats,
 )
-from clients.errors import AdminError, ClientConfigError, ServerUnavailable
+from ffcomp.clients.errors import AdminError, ClientConfigError, ServerUnavailable
 
 __all__ = [
     "CompensationClient", "RobotClient", "PendingPredict", "PredictResult", "RobotStats", "Fallback",

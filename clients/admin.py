@@ -19,8 +19,8 @@ import json
 import sys
 from typing import Any, Callable, Sequence
 
-from clients.errors import AdminError, ClientConfigError, ServerUnavailable
-from schemas import keys, zconf
+from ffcomp.clients.errors import AdminError, ClientConfigError, ServerUnavailable
+from ffcomp.schemas import keys, zconf
 
 
 # --------------------------------------------------------------------------- formatting
@@ -114,7 +114,7 @@ def _err(prog: str, msg: str) -> int:
 
 
 def _run(prog: str, args: argparse.Namespace, body: Callable[[Any], int]) -> int:
-    from clients.client import CompensationClient  # imports zenoh: only once the arguments are fine
+    from ffcomp.clients.client import CompensationClient  # imports zenoh: only once the arguments are fine
 
     if not (0 < args.timeout < 3600):
         return _err(prog, f"--timeout must be in (0, 3600) s, got {args.timeout}")

@@ -1,6 +1,6 @@
 """The Python client of the compensation service: what a team AI imports.
 
-    from clients import CompensationClient
+    from ffcomp.clients import CompensationClient
 
     with CompensationClient("tcp/127.0.0.1:7447") as client:      # or a zenoh.Config / zenoh.Session
         bot = client.robot("ssl-3")
@@ -68,9 +68,9 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import zenoh
 
-from clients.errors import AdminError, ClientConfigError, ServerUnavailable
-from schemas import codec, keys, zconf
-from schemas.errors import MessageError
+from ffcomp.clients.errors import AdminError, ClientConfigError, ServerUnavailable
+from ffcomp.schemas import codec, keys, zconf
+from ffcomp.schemas.errors import MessageError
 
 DEFAULT_TIMEOUT = 0.005  # s: a few 1 kHz periods; the measured p99 round trip is 0.45-1.1 ms
 DEFAULT_ACC_MAX_GAP = 0.5  # s: v_des older than this gives no acceleration estimate

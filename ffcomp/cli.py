@@ -11,18 +11,18 @@ import sys
 
 # subcommand -> ("module:function", one-line help). The function takes argv (list[str]) -> int.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "serve": ("service.cli:serve_main", "run the compensation server"),
-    "replay": ("service.replay:main", "rebuild models offline from MCAP logs"),
-    "log": ("service.logtools:main", "inspect (info) or convert (export) MCAP logs"),
-    "demo": ("sim.demo:main", "server + simulated SSL fleet end to end"),
-    "experiment": ("sim.experiments.cli:main", "reproduce the paper's experiments"),
-    "bench": ("bench.cli:main", "benchmarks: learners, service"),
-    "info": ("clients.admin:info_main", "show one robot's model and counters"),
-    "fleet": ("clients.admin:fleet_main", "list the robots a server holds"),
-    "reset": ("clients.admin:reset_main", "reset one robot's model"),
-    "freeze": ("clients.admin:freeze_main", "stop learning for a robot (predict only)"),
-    "unfreeze": ("clients.admin:unfreeze_main", "resume learning for a robot"),
-    "snapshot": ("clients.admin:snapshot_main", "ask the server to write snapshots now"),
+    "serve": ("ffcomp.service.cli:serve_main", "run the compensation server"),
+    "replay": ("ffcomp.service.replay:main", "rebuild models offline from MCAP logs"),
+    "log": ("ffcomp.service.logtools:main", "inspect (info) or convert (export) MCAP logs"),
+    "demo": ("ffcomp.sim.demo:main", "server + simulated SSL fleet end to end"),
+    "experiment": ("ffcomp.sim.experiments.cli:main", "reproduce the paper's experiments"),
+    "bench": ("ffcomp.bench.cli:main", "benchmarks: learners, service"),
+    "info": ("ffcomp.clients.admin:info_main", "show one robot's model and counters"),
+    "fleet": ("ffcomp.clients.admin:fleet_main", "list the robots a server holds"),
+    "reset": ("ffcomp.clients.admin:reset_main", "reset one robot's model"),
+    "freeze": ("ffcomp.clients.admin:freeze_main", "stop learning for a robot (predict only)"),
+    "unfreeze": ("ffcomp.clients.admin:unfreeze_main", "resume learning for a robot"),
+    "snapshot": ("ffcomp.clients.admin:snapshot_main", "ask the server to write snapshots now"),
 }
 
 

@@ -18,7 +18,7 @@ import re
 import sys
 from typing import Any, Callable
 
-from schemas.errors import ERROR_CODES, MessageError
+from ffcomp.schemas.errors import ERROR_CODES, MessageError
 
 Check = Callable[[Any, str], None]
 """(value, field path) -> None; raises MessageError("bad_field")"""

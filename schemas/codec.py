@@ -2,8 +2,8 @@
 
 Robot traffic (predict, observe, errors) is msgpack; admin and fleet replies are JSON so that
 generic Zenoh tools can read them. Every decode validates with the fast hand-written checks of
-:mod:`schemas.checks` (which agree with the JSON Schemas) and raises
-:class:`schemas.errors.MessageError` with a ``code`` and a message naming the field.
+:mod:`ffcomp.schemas.checks` (which agree with the JSON Schemas) and raises
+:class:`ffcomp.schemas.errors.MessageError` with a ``code`` and a message naming the field.
 
     >>> from schemas import codec
     >>> b = codec.encode_predict_request(t=1.0, seq=7, v_des=[0.5, 0.0, 0.0])
@@ -18,8 +18,8 @@ from typing import Any, Sequence, TypedDict
 
 import msgpack
 
-from schemas.checks import VALIDATORS, is_int, validate
-from schemas.errors import ERROR_CODES, MessageError
+from ffcomp.schemas.checks import VALIDATORS, is_int, validate
+from ffcomp.schemas.errors import ERROR_CODES, MessageError
 
 VERSION = 1
 MAX_PAYLOAD = 1 << 16  # bytes; a v1 message is ~100 B, anything this large is not one of ours

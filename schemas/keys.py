@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import re
 
-from schemas.errors import MessageError
+from ffcomp.schemas.errors import MessageError
 
 DEFAULT_PREFIX = "ffcomp"
 ROBOT_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"

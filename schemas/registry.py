@@ -35,7 +35,7 @@ def schema_bytes(name: str) -> bytes:
     """The schema file's exact bytes (what an MCAP Schema record with encoding "jsonschema" holds)."""
     if name not in SCHEMA_NAMES:
         raise KeyError(f"unknown schema {name!r}; known: {', '.join(SCHEMA_NAMES)}")
-    return resources.files("schemas").joinpath(f"{name}.json").read_bytes()
+    return resources.files("ffcomp.schemas").joinpath(f"{name}.json").read_bytes()
 
 
 @lru_cache(maxsize=None)

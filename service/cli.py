@@ -9,9 +9,9 @@ import sys
 import threading
 from typing import Any
 
-from schemas import keys
-from schemas.zconf import DEFAULT_SERVER_ENDPOINT, add_zenoh_args, zenoh_config
-from service.errors import ConfigError
+from ffcomp.schemas import keys
+from ffcomp.schemas.zconf import DEFAULT_SERVER_ENDPOINT, add_zenoh_args, zenoh_config
+from ffcomp.service.errors import ConfigError
 
 log = logging.getLogger("ffcomp.serve")
 
@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(p)
-    from service.recording.persistence import add_arguments as add_persistence_args
+    from ffcomp.service.recording.persistence import add_arguments as add_persistence_args
 
     add_persistence_args(p)
     return p
@@ -49,7 +49,7 @@ def serve_main(argv: list[str]) -> int:
             print("ffcomp serve: give the fleet file once (--fleet or --config *.toml)", file=sys.stderr)
             return 2
         fleet_path, args.zenoh_config = args.zenoh_config, None
-    from service.config import load_fleet  # after argument parsing: --help stays fast
+    from ffcomp.service.config import load_fleet  # after argument parsing: --help stays fast
 
     try:
         fleet = load_fleet(fleet_path)
@@ -70,8 +70,8 @@ def serve_main(argv: list[str]) -> int:
         print(f"ffcomp serve: {exc}", file=sys.stderr)
         return 2
 
-    from service.recording.persistence import Persistence
-    from service.server import Server, default_server_id
+    from ffcomp.service.recording.persistence import Persistence
+    from ffcomp.service.server import Server, default_server_id
 
     server_id = args.server_id or default_server_id()
     try:

@@ -9,7 +9,7 @@ The learner sees normalised data: x̃ = s ⊘ input_bounds and ỹ = Δv ⊘ out
 original ROS code does for every learner), so learner hyper-parameters are dimensionless.
 
 Pure: no I/O, no clock, no threads. Time alignment (which measurement answers which command)
-is the caller's job (:mod:`service.pairing`).
+is the caller's job (:mod:`ffcomp.service.pairing`).
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners import Learner, from_state
-from service.learners.base import check_positive_array
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import Learner, from_state
+from ffcomp.service.learners.base import check_positive_array
 
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
 

@@ -35,10 +35,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from schemas.keys import is_robot_id
-from service.compensator import Compensator, CompensatorSettings
-from service.errors import ConfigError
-from service.learners import REGISTRY, learner_params, make
+from ffcomp.schemas.keys import is_robot_id
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.errors import ConfigError
+from ffcomp.service.learners import REGISTRY, learner_params, make
 
 PRESETS: tuple[str, ...] = ("ssl_omni", "tracked")
 DEFAULT_FLEET = "default_fleet"
@@ -138,7 +138,7 @@ def preset(name: str) -> dict[str, Any]:
 
 
 def _preset_text(name: str) -> str:
-    return resources.files("service").joinpath("presets", f"{name}.toml").read_text(encoding="utf-8")
+    return resources.files("ffcomp.service").joinpath("presets", f"{name}.toml").read_text(encoding="utf-8")
 
 
 def _fleet(doc: dict[str, Any], source: str) -> FleetConfig:

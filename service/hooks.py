@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
-    from service.robot import RobotSlot
+    from ffcomp.service.robot import RobotSlot
 
 
 @runtime_checkable

@@ -21,8 +21,8 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from service.recording.layout import log_files
-from service.recording.reader import FileReport, read_file
+from ffcomp.service.recording.layout import log_files
+from ffcomp.service.recording.reader import FileReport, read_file
 
 
 def _iso(ns: int | None) -> str:

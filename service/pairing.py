@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import ConfigError
+from ffcomp.service.errors import ConfigError
 
 
 @dataclass(frozen=True, slots=True)

@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from service.compensator import Compensator
-from service.recording.layout import log_files
-from service.recording.reader import FileReport, covered_by
-from service.replay import replay
-from service.snapshots import SnapshotStore
+from ffcomp.service.compensator import Compensator
+from ffcomp.service.recording.layout import log_files
+from ffcomp.service.recording.reader import FileReport, covered_by
+from ffcomp.service.replay import replay
+from ffcomp.service.snapshots import SnapshotStore
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 Rebuilds each robot's model from the recorded samples. With the recorded learner and settings the
 result is the live model, bit for bit. With ``--learner``/``--set`` it shows what another learner
-or other parameters would have done on the same data (see :mod:`service.recording.rebuild` for the
+or other parameters would have done on the same data (see :mod:`ffcomp.service.recording.rebuild` for the
 robot model this assumes): the per-axis RMS error without compensation (estimated), with the live
 compensation (recorded) and with the replayed one, over all samples and over the second half.
 
@@ -19,11 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from service.compensator import Compensator
-from service.errors import ConfigError
-from service.recording.rebuild import Rebuilder, RobotRebuild
-from service.recording.reader import LogSet
-from service.snapshots import SnapshotStore
+from ffcomp.service.compensator import Compensator
+from ffcomp.service.errors import ConfigError
+from ffcomp.service.recording.rebuild import Rebuilder, RobotRebuild
+from ffcomp.service.recording.reader import LogSet
+from ffcomp.service.snapshots import SnapshotStore
 
 REPLAY_KINDS = frozenset({"sample", "event"})
 

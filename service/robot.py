@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from schemas.errors import MessageError
-from service.compensator import Compensator
-from service.config import RobotClass
-from service.errors import ConfigError
-from service.pairing import CommandHistory
+from ffcomp.schemas.errors import MessageError
+from ffcomp.service.compensator import Compensator
+from ffcomp.service.config import RobotClass
+from ffcomp.service.errors import ConfigError
+from ffcomp.service.pairing import CommandHistory
 
 
 @dataclass(frozen=True, slots=True)

@@ -19,16 +19,16 @@ from typing import Any, Callable
 
 import zenoh
 
-from schemas import keys
-from schemas.codec import (check_observe_item, check_predict_request_item, decode_observe, decode_observe_batch,
+from ffcomp.schemas import keys
+from ffcomp.schemas.codec import (check_observe_item, check_predict_request_item, decode_observe, decode_observe_batch,
                            decode_predict_batch_request, decode_predict_request, encode, encode_json,
                            encode_predict_batch_reply, encode_predict_reply, error_of, error_reply)
-from schemas.errors import MessageError
-from service.config import FleetConfig
-from service.hooks import NullRecorder, Recorder, SnapshotHook
-from service.robot import Fleet, RobotSlot, check_observe, state_from
-from service.timing import GcPauses, Tally
-from service.worker import LearningWorker
+from ffcomp.schemas.errors import MessageError
+from ffcomp.service.config import FleetConfig
+from ffcomp.service.hooks import NullRecorder, Recorder, SnapshotHook
+from ffcomp.service.robot import Fleet, RobotSlot, check_observe, state_from
+from ffcomp.service.timing import GcPauses, Tally
+from ffcomp.service.worker import LearningWorker
 
 log = logging.getLogger("ffcomp.server")
 

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from schemas.keys import is_robot_id
-from service.compensator import Compensator
-from service.errors import StateError
-from service.recording import codec_bridge
+from ffcomp.schemas.keys import is_robot_id
+from ffcomp.service.compensator import Compensator
+from ffcomp.service.errors import StateError
+from ffcomp.service.recording import codec_bridge
 
 MAGIC = b"FFCSNAP1"
 FORMAT = "ffcomp-snapshot"

@@ -25,9 +25,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.hooks import NullRecorder, Recorder
-from service.recording.records import sample_record_of
-from service.robot import RobotSlot
+from ffcomp.service.hooks import NullRecorder, Recorder
+from ffcomp.service.recording.records import sample_record_of
+from ffcomp.service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
 

@@ -4,7 +4,7 @@ Two implementations share one interface, so an experiment swaps one for the othe
 changes:
 
 * :class:`LocalCompensation` — the pure core in this process, wired exactly as the server wires it
-  (predict → remember the command in a :class:`~service.pairing.CommandHistory` → a measurement
+  (predict → remember the command in a :class:`~ffcomp.service.pairing.CommandHistory` → a measurement
   stamped t answers the command issued at t − τ → ``Compensator.learn``);
 * ``sim.remote.ServerCompensation`` — the real client against a real server process.
 
@@ -18,8 +18,8 @@ from typing import Protocol
 
 import numpy as np
 
-from service.compensator import Compensator
-from service.pairing import Command, CommandHistory
+from ffcomp.service.compensator import Compensator
+from ffcomp.service.pairing import Command, CommandHistory
 
 
 class Compensation(Protocol):

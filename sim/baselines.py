@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.trajectories import Trajectory
+from ffcomp.sim.trajectories import Trajectory
 
 
 @dataclass(frozen=True)

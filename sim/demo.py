@@ -3,7 +3,7 @@
 Starts ``ffcomp serve`` (the shipped default fleet; on tcp/127.0.0.1:7447 when that port is free,
 else on a free port), then drives several simulated SSL robots through it in lockstep at 100 Hz,
 each with its own wheel disturbance and its own trajectory, with 100 ms between command and
-measurement. Every robot's AI side is the real client (:mod:`clients.client`); the simulated AI
+measurement. Every robot's AI side is the real client (:mod:`ffcomp.clients.client`); the simulated AI
 clock is the sender's clock. Prints per robot the velocity error of the first and the last
 iteration, and leaves the server's MCAP log, a JSON summary and plots in the output folder.
 """
@@ -17,15 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.client import CompensationClient
-from sim.experiments.common import pyplot, seed_for, subsample, write_json
-from sim.loop import IterationRunner, OmniDriver, RobotSide
-from sim.metrics import omni_metrics
-from sim.omni import TRACKING_DISTURBANCE, OmniDisturbance, OmniParams, OmniRobot
-from sim.progress import Progress
-from sim.remote import ServerCompensation, ServerProcess, free_port
-from sim.setups import SSLLink
-from sim.trajectories import circle, rounded_rectangle, star
+from ffcomp.clients.client import CompensationClient
+from ffcomp.sim.experiments.common import pyplot, seed_for, subsample, write_json
+from ffcomp.sim.loop import IterationRunner, OmniDriver, RobotSide
+from ffcomp.sim.metrics import omni_metrics
+from ffcomp.sim.omni import TRACKING_DISTURBANCE, OmniDisturbance, OmniParams, OmniRobot
+from ffcomp.sim.progress import Progress
+from ffcomp.sim.remote import ServerCompensation, ServerProcess, free_port
+from ffcomp.sim.setups import SSLLink
+from ffcomp.sim.trajectories import circle, rounded_rectangle, star
 
 DEFAULT_PORT = 7447
 

@@ -23,10 +23,10 @@ from typing import Protocol
 
 import numpy as np
 
-from sim.ai import Compensation
-from sim.baselines import PDFeedback
-from sim.sensing import DelayLine, Frame, PoseNoise, VelocityEstimator, VelocitySample, wrap
-from sim.trajectories import Trajectory
+from ffcomp.sim.ai import Compensation
+from ffcomp.sim.baselines import PDFeedback
+from ffcomp.sim.sensing import DelayLine, Frame, PoseNoise, VelocityEstimator, VelocitySample, wrap
+from ffcomp.sim.trajectories import Trajectory
 
 
 class Plant(Protocol):

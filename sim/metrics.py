@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from sim.loop import IterationLog
+from ffcomp.sim.loop import IterationLog
 
 
 def true_interval_velocity(log: IterationLog) -> np.ndarray:

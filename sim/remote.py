@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from clients.client import CompensationClient, RobotClient
-from service.compensator import CompensatorSettings
-from sim.setups import LEARNER_PARAMS, Backend, learner_kind, ssl_settings, tracked_settings
+from ffcomp.clients.client import CompensationClient, RobotClient
+from ffcomp.service.compensator import CompensatorSettings
+from ffcomp.sim.setups import LEARNER_PARAMS, Backend, learner_kind, ssl_settings, tracked_settings
 
 SSL_DT, TRACKED_DT = 0.01, 0.025
 TAU = 0.1

@@ -13,14 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from service.compensator import Compensator, CompensatorSettings
-from service.learners import make
-from sim.ai import Compensation, LocalCompensation, NoCompensation
-from sim.baselines import PDFeedback, PDGains
-from sim.loop import OmniDriver, RobotSide, TrackedDriver
-from sim.omni import OmniDisturbance, OmniParams, OmniRobot
-from sim.tracked import Ramp, TrackedParams, TrackedRobot
-from sim.trajectories import Trajectory
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.learners import make
+from ffcomp.sim.ai import Compensation, LocalCompensation, NoCompensation
+from ffcomp.sim.baselines import PDFeedback, PDGains
+from ffcomp.sim.loop import OmniDriver, RobotSide, TrackedDriver
+from ffcomp.sim.omni import OmniDisturbance, OmniParams, OmniRobot
+from ffcomp.sim.tracked import Ramp, TrackedParams, TrackedRobot
+from ffcomp.sim.trajectories import Trajectory
 
 LEARNERS = ("lwpr", "sogp", "rls")
 BASELINES = ("none", "pd")

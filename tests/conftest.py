@@ -52,8 +52,6 @@ from typing import Any, Callable, Iterator
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # tests import the packages from the work tree
-    sys.path.insert(0, str(REPO))
 TESTS = Path(__file__).resolve().parent
 if str(TESTS) not in sys.path:  # `from conftest import start_server` works from any test module
     sys.path.insert(0, str(TESTS))
@@ -175,7 +173,6 @@ def start_server(port: int | None = None, *extra_args: str, env: dict[str, str] 
     args += list(extra_args)
     full_env = dict(os.environ)
     full_env["PYTHONUNBUFFERED"] = "1"
-    full_env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), full_env.get("PYTHONPATH", "")]))
     # Recordings and snapshots go to a fresh directory per server unless the caller chooses one.
     data_dir = Path(tempfile.mkdtemp(prefix=f"ffcomp-data-{port}-"))
     full_env["FFCOMP_DATA"] = str(data_dir)

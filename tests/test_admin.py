@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from clients import CompensationClient
-from clients.admin import format_fleet, format_info, format_table, info_main
+from ffcomp.clients import CompensationClient
+from ffcomp.clients.admin import format_fleet, format_info, format_table, info_main
 from conftest import REPO, client_zenoh_config, free_port
 
 

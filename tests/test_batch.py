@@ -17,9 +17,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from schemas import codec
-from schemas.checks import validate
-from schemas.errors import MessageError
+from ffcomp.schemas import codec
+from ffcomp.schemas.checks import validate
+from ffcomp.schemas.errors import MessageError
 from test_server import TIMEOUT, Raw, _learn_a_bit, _trajectory, model_state, raw  # noqa: F401 (fixture)
 
 PREFIX = "ffcomp"
@@ -29,7 +29,7 @@ BATCH_OBSERVE = f"{PREFIX}/batch/observe"
 
 @pytest.fixture(scope="module")
 def client(server):
-    from clients import CompensationClient
+    from ffcomp.clients import CompensationClient
 
     c = CompensationClient(f"tcp/127.0.0.1:{server.port}", timeout=2.0, backoff_after=0)
     try:
@@ -198,7 +198,7 @@ def test_client_batch_keeps_per_robot_state_and_falls_back_per_robot(client) -> 
 
 
 def test_client_batch_falls_back_when_no_server_answers() -> None:
-    from clients import CompensationClient
+    from ffcomp.clients import CompensationClient
     from conftest import free_port
 
     with CompensationClient(f"tcp/127.0.0.1:{free_port()}", timeout=0.05) as c:
@@ -217,8 +217,8 @@ def test_batches_are_recorded_once_as_sent_and_replay_exactly(server_factory, tm
     from mcap.reader import make_reader
 
     from conftest import TEST_FLEET, open_client as open_session
-    from service import logtools, replay as replay_mod
-    from service.recording.reader import LogSet
+    from ffcomp.service import logtools, replay as replay_mod
+    from ffcomp.service.recording.reader import LogSet
 
     srv = server_factory("--fleet", str(TEST_FLEET))
     raw = Raw(open_session(srv.port))

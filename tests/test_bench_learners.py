@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from bench import learners as bench
-from service.learners import REGISTRY
+from ffcomp.bench import learners as bench
+from ffcomp.service.learners import REGISTRY
 
 WORKLOADS = {"lwpr": {"cross", "compensation"}, "rls": {"cross", "compensation"},
              "sogp": {"cross", "cross_cap100", "compensation"}}
@@ -71,7 +71,7 @@ def test_machine_note(quick_run: tuple[int, dict, str]) -> None:
 
 def test_missing_learner_module_fails_loudly(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setitem(REGISTRY, "ghost", "service.learners.no_such_module:Ghost")
+    monkeypatch.setitem(REGISTRY, "ghost", "ffcomp.service.learners.no_such_module:Ghost")
     out = tmp_path / "x.json"
     assert bench.main(["--quick", "--json", str(out)]) != 0
     assert "ghost" in capsys.readouterr().err

@@ -7,9 +7,9 @@ import struct
 import numpy as np
 import pytest
 
-from service.recording import McapRecorder
-from service.recording._chunk_kernels import frame_messages, give_back_sequences, message_indexes, take_sequences
-from service.recording.reader import LogSet
+from ffcomp.service.recording import McapRecorder
+from ffcomp.service.recording._chunk_kernels import frame_messages, give_back_sequences, message_indexes, take_sequences
+from ffcomp.service.recording.reader import LogSet
 
 
 def _messages(rng, n):

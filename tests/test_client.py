@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients import ClientConfigError, CompensationClient, Fallback
+from ffcomp.clients import ClientConfigError, CompensationClient, Fallback
 from conftest import client_zenoh_config, free_port
-from schemas import codec, keys
+from ffcomp.schemas import codec, keys
 
 PREFIX = "ffcomp"
 

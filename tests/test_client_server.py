@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients import CompensationClient, Fallback
+from ffcomp.clients import CompensationClient, Fallback
 from conftest import client_zenoh_config, start_server
 
 FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"  # class "ssl": LWPR, min_samples 20

@@ -14,10 +14,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.compensator import Compensator, CompensatorSettings
-from service.errors import ConfigError, InputError, StateError
-from service.learners import make
-from service.pairing import Command, CommandHistory
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import make
+from ffcomp.service.pairing import Command, CommandHistory
 
 G = np.array([0.8, 1.15, 0.9])
 B = np.array([0.03, -0.02, 0.05])

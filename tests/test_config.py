@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from service.config import PRESETS, load_fleet, parse_fleet, preset
-from service.errors import ConfigError
+from ffcomp.service.config import PRESETS, load_fleet, parse_fleet, preset
+from ffcomp.service.errors import ConfigError
 
 
 def test_default_fleet_has_the_papers_two_robots() -> None:
@@ -90,13 +90,13 @@ def test_missing_file_is_a_config_error(tmp_path) -> None:
 def _zargs(*argv: str):
     import argparse
 
-    from schemas.zconf import add_zenoh_args
+    from ffcomp.schemas.zconf import add_zenoh_args
 
     return add_zenoh_args(argparse.ArgumentParser()).parse_args(list(argv))
 
 
 def test_zenoh_defaults_are_hermetic_peer_mode() -> None:
-    from schemas.zconf import zenoh_config
+    from ffcomp.schemas.zconf import zenoh_config
 
     conf = zenoh_config(_zargs(), default_listen=["tcp/127.0.0.1:7447"])
     assert conf.get_json("mode") == '"peer"'
@@ -107,7 +107,7 @@ def test_zenoh_defaults_are_hermetic_peer_mode() -> None:
 
 
 def test_zenoh_flags_pass_through(tmp_path) -> None:
-    from schemas.zconf import zenoh_config
+    from ffcomp.schemas.zconf import zenoh_config
 
     conf = zenoh_config(_zargs("--mode", "client", "--connect", "tcp/10.0.0.1:7447", "--connect", "tcp/10.0.0.2:7447",
                                "--cfg", "transport/link/tx/lease:3000", "--cfg", 'listen/endpoints:["tcp/127.0.0.1:0"]',
@@ -128,8 +128,8 @@ def test_zenoh_flags_pass_through(tmp_path) -> None:
 
 # ----------------------------------------------------------------------------- fleet limits
 def test_robot_limit_and_restored_model_must_fit_its_class() -> None:
-    from schemas.errors import MessageError
-    from service.robot import Fleet
+    from ffcomp.schemas.errors import MessageError
+    from ffcomp.service.robot import Fleet
 
     fleet = Fleet(parse_fleet('[server]\nmax_robots = 2\n[classes.a]\nlearner = "rls"\n'
                               '[classes.a.settings]\nn_axes = 2\nuse_acc = false\n'))

@@ -14,8 +14,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners import REGISTRY, Learner, from_state, learner_params, make
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import REGISTRY, Learner, from_state, learner_params, make
 
 N_IN, N_OUT = 3, 2
 
@@ -90,7 +90,7 @@ def state_bytes(lrn: Learner) -> bytes:
 
 def float_arrays(obj: Any, path: str = "") -> dict[str, np.ndarray]:
     """Every packed array (and float scalar/list) inside a get_state()["data"] tree, by path."""
-    from service.learners.state import unpack_array
+    from ffcomp.service.learners.state import unpack_array
 
     out: dict[str, np.ndarray] = {}
     if isinstance(obj, dict) and {"dtype", "shape", "data"} <= set(obj):

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from conftest import REPO, ServerProcess, free_port, open_client, start_server, wait_for_server
-from schemas import codec, keys
-from service import replay as replay_mod
-from service.recording.reader import LogSet
-from service.snapshots import SnapshotStore
+from ffcomp.schemas import codec, keys
+from ffcomp.service import replay as replay_mod
+from ffcomp.service.recording.reader import LogSet
+from ffcomp.service.snapshots import SnapshotStore
 
 FLEET = """
 [server]
@@ -242,7 +242,7 @@ def test_failing_disk_does_not_block_predict(tmp_path):
     cmd = [sys.executable, "-c", _LIMITED.format(limit=30_000), "--listen", f"tcp/127.0.0.1:{port}",
            "--fleet", str(_fleet(tmp_path)), "--data", str(tmp_path / "data"), "--no-snapshots",
            "--server-id", "fulldisk", "--log-level", "ERROR"]
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = dict(os.environ)
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=env, cwd=str(tmp_path))
     srv = ServerProcess(proc, port, keys.DEFAULT_PREFIX, tmp_path / "none.log")

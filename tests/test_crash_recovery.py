@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import time
 
-from service.recovery import recover
-from service.recording import McapRecorder
-from service.snapshots import SnapshotStore
+from ffcomp.service.recovery import recover
+from ffcomp.service.recording import McapRecorder
+from ffcomp.service.snapshots import SnapshotStore
 from test_recorder_support import LiveSim, state_bytes
 
 

@@ -6,16 +6,16 @@ import importlib.util
 
 import pytest
 
-from sim.experiments import tracking
-from sim.experiments.common import Options
+from ffcomp.sim.experiments import tracking
+from ffcomp.sim.experiments.common import Options
 
 
 def _learner() -> str:
-    return "lwpr" if importlib.util.find_spec("service.learners.lwpr") else "rls"
+    return "lwpr" if importlib.util.find_spec("ffcomp.service.learners.lwpr") else "rls"
 
 
 def test_via_server_matches_in_process_on_a_quick_tracking_run(tmp_path):
-    from sim.remote import ServerBackend
+    from ffcomp.sim.remote import ServerBackend
 
     learner = _learner()
     local = tracking.run(Options(quick=True, seed=3), controllers=["none", learner])

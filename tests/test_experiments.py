@@ -12,7 +12,7 @@ from ffcomp.cli import main as ffcomp
 
 def _learner() -> str:
     """LWPR if it is there, else RLS (the learners are developed in parallel)."""
-    return "lwpr" if importlib.util.find_spec("service.learners.lwpr") else "rls"
+    return "lwpr" if importlib.util.find_spec("ffcomp.service.learners.lwpr") else "rls"
 
 
 def _is_png(path) -> bool:
@@ -73,8 +73,8 @@ def test_unknown_experiment_is_a_clear_error(capsys):
 
 
 def test_ramp_oracle_plant_is_exact_compensation_for_both_creep_models():
-    from sim.experiments import ramp
-    from sim.tracked import TrackedRobot
+    from ffcomp.sim.experiments import ramp
+    from ffcomp.sim.tracked import TrackedRobot
 
     assert ramp.RAMP.isotropic and ramp.SIM_FACTS_RAMP.kappa_long == 0.005  # the headline and the proposal
     for model in (ramp.RAMP, ramp.SIM_FACTS_RAMP):
@@ -94,8 +94,8 @@ def test_ramp_oracle_plant_is_exact_compensation_for_both_creep_models():
 
 
 def test_ramp_quick_splits_the_drift_and_the_imu_learner_reaches_the_oracle():
-    from sim.experiments import ramp
-    from sim.experiments.common import Options
+    from ffcomp.sim.experiments import ramp
+    from ffcomp.sim.experiments.common import Options
 
     res = ramp.run(Options(quick=True))
     assert res["model"] == "isotropic" and res["ramp"]["kappa_long"] is None

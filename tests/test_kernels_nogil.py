@@ -2,7 +2,7 @@
 behind a learner update in progress (issue 4: "predict never waits for learning")."""
 from numba.core.registry import CPUDispatcher
 
-from service.learners import _lwpr_kernels, _sogp_kernels
+from ffcomp.service.learners import _lwpr_kernels, _sogp_kernels
 
 
 def _kernels(module):

@@ -6,8 +6,8 @@ import json
 import jsonschema
 from mcap.reader import make_reader
 
-from service import logtools
-from service.recording import McapRecorder
+from ffcomp.service import logtools
+from ffcomp.service.recording import McapRecorder
 from test_recorder_support import LiveSim
 
 

@@ -10,10 +10,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.errors import ConfigError, InputError
-from service.learners import from_state, make
-from service.learners.lwpr import LWPR
-from service.learners.state import pack_array, unpack_array
+from ffcomp.service.errors import ConfigError, InputError
+from ffcomp.service.learners import from_state, make
+from ffcomp.service.learners.lwpr import LWPR
+from ffcomp.service.learners.state import pack_array, unpack_array
 
 DATA = Path(__file__).parent / "data" / "lwpr"
 

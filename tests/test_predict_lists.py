@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.compensator import Compensator, CompensatorSettings
-from service.learners import make
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.learners import make
 
 
 def _bits(values) -> list[int]:

@@ -15,8 +15,8 @@ import time
 import pytest
 from mcap.reader import make_reader
 
-from service.recording import McapRecorder
-from service.recording.reader import LogSet
+from ffcomp.service.recording import McapRecorder
+from ffcomp.service.recording.reader import LogSet
 from test_recorder_support import LiveSim
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -104,7 +104,7 @@ def test_rotation_by_time_keeps_every_file_clean(tmp_path):
 _CHILD = textwrap.dedent("""
     import mmap, os, struct, sys, time
     sys.path.insert(0, {here!r})
-    from service.recording import McapRecorder
+    from ffcomp.service.recording import McapRecorder
     counter = mmap.mmap(os.open({counter!r}, os.O_RDWR), 8)
     rec = McapRecorder({logdir!r}, flush_interval={flush!r})
     rate = {rate}
@@ -154,7 +154,7 @@ _FSIZE_CHILD = textwrap.dedent("""
     sys.path.insert(0, {here!r})
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)            # writes past the limit fail with EFBIG
     resource.setrlimit(resource.RLIMIT_FSIZE, (30000, 30000))
-    from service.recording import McapRecorder
+    from ffcomp.service.recording import McapRecorder
     events = []
     rec = McapRecorder({logdir!r}, flush_interval=0.01, retry_interval=0.05, on_event=events.append)
     worst = 0.0
@@ -194,7 +194,7 @@ def test_failing_disk_drops_and_counts_without_blocking(tmp_path):
 def _frame_chunks(msgs, chunk_bytes):
     """(records, channel ids, log times, offsets) chunks of (channel id, log time, data, sequence)
     messages, framed as the recorder frames them."""
-    from service.recording.mcapfile import MESSAGE_FIXED, MESSAGE_HEAD
+    from ffcomp.service.recording.mcapfile import MESSAGE_FIXED, MESSAGE_HEAD
 
     chunks, buf, cids, times, offsets = [], bytearray(), [], [], []
     for cid, t, data, seq in msgs:
@@ -271,7 +271,7 @@ def test_chunk_file_reads_back_as_mcaps_writer_file(compression, level):
     from mcap.stream_reader import StreamReader
     from mcap.writer import CompressionType, Writer
 
-    from service.recording.mcapfile import McapChunkFile
+    from ffcomp.service.recording.mcapfile import McapChunkFile
 
     rnd = random.Random(3)
     msgs = [(rnd.randint(1, 3), 10_000 + i * 7 - rnd.randint(0, 50), rnd.randbytes(rnd.randint(0, 300)), i + 1)
@@ -324,7 +324,7 @@ def test_chunk_file_reads_back_as_mcaps_writer_file(compression, level):
 def test_chunk_file_refuses_what_it_cannot_write(tmp_path):
     import io
 
-    from service.recording.mcapfile import McapChunkFile
+    from ffcomp.service.recording.mcapfile import McapChunkFile
 
     with pytest.raises(ValueError, match="compression"):
         McapChunkFile(io.BytesIO(), compression="brotli")
@@ -340,7 +340,7 @@ def test_chunk_file_refuses_what_it_cannot_write(tmp_path):
 
 
 def test_wire_bytes_are_recorded_as_they_are(tmp_path):
-    from schemas import codec
+    from ffcomp.schemas import codec
 
     raw = codec.encode_predict_request(1.5, 7, [0.1, 0.2, 0.3])
     with McapRecorder(tmp_path, flush_interval=0.01) as rec:
@@ -355,7 +355,7 @@ def test_fast_linear_reader_matches_mcap_stream_reader(tmp_path):
     from mcap.records import Channel, Message, Schema
     from mcap.stream_reader import StreamReader
 
-    from service.recording import linear
+    from ffcomp.service.recording import linear
 
     rec = McapRecorder(tmp_path / "log", flush_interval=0.01)
     sim = LiveSim(rec)

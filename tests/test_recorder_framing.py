@@ -10,10 +10,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.recording import McapRecorder
-from service.recording.framing import frame_samples
-from service.recording.reader import LogSet
-from service.recording.records import sample_record
+from ffcomp.service.recording import McapRecorder
+from ffcomp.service.recording.framing import frame_samples
+from ffcomp.service.recording.reader import LogSet
+from ffcomp.service.recording.records import sample_record
 
 
 def _canonical(x):
@@ -100,7 +100,7 @@ def _read(path):
 def test_pair_and_batch_calls_log_what_single_records_log(tmp_path):
     """record_pair and record_samples write the same channels, sequences, log times and messages
     as the equivalent record() calls."""
-    from schemas import codec
+    from ffcomp.schemas import codec
 
     rng = np.random.default_rng(3)
     bulk = McapRecorder(tmp_path / "bulk", flush_interval=0.01, chunk_size=2048)
@@ -172,7 +172,7 @@ def test_bulk_calls_drop_and_count_when_the_queue_is_full(tmp_path):
 def test_a_record_queued_before_a_sample_stays_before_it_in_the_file(tmp_path):
     """More records queued than one writer slice, then a robot's config event, then its first
     sample: in file order (what replay reads) the event still comes first."""
-    from service.recording.writer import SLICE
+    from ffcomp.service.recording.writer import SLICE
 
     rng = np.random.default_rng(6)
     rec = McapRecorder(tmp_path, flush_interval=5.0)

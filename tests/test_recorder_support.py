@@ -8,11 +8,11 @@ from typing import Any
 
 import numpy as np
 
-import schemas
-from schemas import codec
-from service.compensator import Compensator, CompensatorSettings
-from service.learners import make
-from service.recording.records import config_event, robot_event, sample_record
+from ffcomp import schemas
+from ffcomp.schemas import codec
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.learners import make
+from ffcomp.service.recording.records import config_event, robot_event, sample_record
 
 SETTINGS = {"n_axes": 3, "use_acc": True, "min_samples": 20, "input_bounds": 2.0, "output_bounds": 0.5}
 

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from service import replay as replay_mod
-from service.errors import ConfigError
-from service.recording import McapRecorder
-from service.recording.reader import LogSet
+from ffcomp.service import replay as replay_mod
+from ffcomp.service.errors import ConfigError
+from ffcomp.service.recording import McapRecorder
+from ffcomp.service.recording.reader import LogSet
 from test_recorder_support import LiveSim, state_bytes
 
 

@@ -8,9 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners import from_state, make
-from service.learners.rls import RLS
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import from_state, make
+from ffcomp.service.learners.rls import RLS
 
 DATA = Path(__file__).parent / "data" / "otl"
 
@@ -190,7 +190,7 @@ def test_dither_only_in_training_and_replayed_from_a_snapshot() -> None:
 
 def test_dither_amplitude_is_uniform_in_range() -> None:
     """The dither generator draws U(-1, 1): bounded, centred, variance 1/3."""
-    from service.learners.rls import _splitmix_uniform
+    from ffcomp.service.learners.rls import _splitmix_uniform
 
     state = np.array([123], dtype=np.uint64)
     draws = np.array([_splitmix_uniform(state) for _ in range(20000)])

@@ -18,9 +18,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from schemas import codec, json_schema, keys, schema_bytes, schema_names
-from schemas.checks import validate
-from schemas.errors import ERROR_CODES, MessageError
+from ffcomp.schemas import codec, json_schema, keys, schema_bytes, schema_names
+from ffcomp.schemas.checks import validate
+from ffcomp.schemas.errors import ERROR_CODES, MessageError
 
 VALIDATORS = {name: jsonschema.Draft202012Validator(json_schema(name)) for name in schema_names()}
 

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from conftest import REPO, open_client, start_server
-from schemas import codec
-from schemas.checks import validate
+from ffcomp.schemas import codec
+from ffcomp.schemas.checks import validate
 
 FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"
 TIMEOUT = 5.0

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from conftest import free_port, open_client
-from schemas import codec
-from schemas.checks import validate
-from service.config import load_fleet, parse_fleet
-from service.robot import RobotSlot
-from service.worker import LearningWorker
+from ffcomp.schemas import codec
+from ffcomp.schemas.checks import validate
+from ffcomp.service.config import load_fleet, parse_fleet
+from ffcomp.service.robot import RobotSlot
+from ffcomp.service.worker import LearningWorker
 
 FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"
 
@@ -160,8 +160,8 @@ def test_predict_never_sees_a_half_updated_model() -> None:
 
 
 def test_server_records_every_message_sample_summary_and_event() -> None:
-    from schemas.zconf import client_config
-    from service.server import Server
+    from ffcomp.schemas.zconf import client_config
+    from ffcomp.service.server import Server
 
     port = free_port()
     fleet = parse_fleet(FLEET.read_text().replace("summary_interval = 0.5", "summary_interval = 0.05"))

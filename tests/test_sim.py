@@ -6,17 +6,17 @@ import math
 import numpy as np
 import pytest
 
-from sim.ai import LocalCompensation, NoCompensation
-from sim.loop import RobotSide, run_iteration
-from sim.metrics import omni_metrics, true_interval_velocity
-from sim.omni import (
+from ffcomp.sim.ai import LocalCompensation, NoCompensation
+from ffcomp.sim.loop import RobotSide, run_iteration
+from ffcomp.sim.metrics import omni_metrics, true_interval_velocity
+from ffcomp.sim.omni import (
     RIGHT_REAR_WHEEL, TRACKING_DISTURBANCE, OmniDisturbance, OmniParams, OmniRobot, body_velocity, forward_matrix,
     wheel_matrix,
 )
-from sim.sensing import Frame, VelocityEstimator, gaussian_taps
-from sim.setups import ssl_run, tracked_run
-from sim.tracked import FLAT, Ramp, TrackedParams, TrackedRobot
-from sim.trajectories import back_and_forth, circle, rounded_rectangle, ssl_set, star, turn_in_place
+from ffcomp.sim.sensing import Frame, VelocityEstimator, gaussian_taps
+from ffcomp.sim.setups import ssl_run, tracked_run
+from ffcomp.sim.tracked import FLAT, Ramp, TrackedParams, TrackedRobot
+from ffcomp.sim.trajectories import back_and_forth, circle, rounded_rectangle, ssl_set, star, turn_in_place
 
 
 # ----------------------------------------------------------------------------- kinematics

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from service.errors import StateError
-from service.snapshots import MAGIC, Periodic, SnapshotStore, read_snapshot
+from ffcomp.service.errors import StateError
+from ffcomp.service.snapshots import MAGIC, Periodic, SnapshotStore, read_snapshot
 from test_recorder_support import LiveSim, state_bytes
 
 
@@ -83,7 +83,7 @@ def test_killed_writer_never_leaves_a_torn_snapshot(tmp_path):
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(os.path.dirname(__file__))!r})
-        from service.snapshots import SnapshotStore
+        from ffcomp.service.snapshots import SnapshotStore
         from test_recorder_support import LiveSim
         class N:
             def record(self, *a): pass

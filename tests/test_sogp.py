@@ -10,9 +10,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners import from_state, make
-from service.learners.sogp import SOGP
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import from_state, make
+from ffcomp.service.learners.sogp import SOGP
 
 DATA = Path(__file__).parent / "data" / "otl"
 GOLDEN = dict(length_scale=0.4, amplitude=1.0, noise=0.01, epsilon=1e-3, capacity=8)

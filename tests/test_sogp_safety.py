@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.learners.sogp import SOGP
+from ffcomp.service.learners.sogp import SOGP
 
 INPUT_SCALE = np.array([0.5, 0.5, 1.0, 0.25, 0.25, 1.0])  # (vx, vy, ω, ax, ay, α) bounds
 

@@ -9,14 +9,14 @@ import importlib
 import inspect
 from typing import Any
 
-from service.errors import ConfigError, StateError
-from service.learners.base import Learner
+from ffcomp.service.errors import ConfigError, StateError
+from ffcomp.service.learners.base import Learner
 
 # name -> "module:Class"; imported lazily so that e.g. RLS users never compile LWPR kernels.
 REGISTRY: dict[str, str] = {
-    "lwpr": "service.learners.lwpr:LWPR",
-    "rls": "service.learners.rls:RLS",
-    "sogp": "service.learners.sogp:SOGP",
+    "lwpr": "ffcomp.service.learners.lwpr:LWPR",
+    "rls": "ffcomp.service.learners.rls:RLS",
+    "sogp": "ffcomp.service.learners.sogp:SOGP",
 }
 
 

@@ -1,4 +1,4 @@
-"""Compiled per-sample kernels of :mod:`service.learners.lwpr` (numba, no fastmath, no threads).
+"""Compiled per-sample kernels of :mod:`ffcomp.service.learners.lwpr` (numba, no fastmath, no threads).
 
 The model of one output dimension is a block of receptive-field *records*: ``data[d, k, :]`` is
 one flat float64 vector per RF, with the fields at the offsets given by :func:`layout`.  Matrices

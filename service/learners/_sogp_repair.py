@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.learners import _sogp_kernels as kern
+from ffcomp.service.learners import _sogp_kernels as kern
 
 # Smallest posterior/prior variance ratio kept in any whitened direction: far below any real
 # posterior (σ²/(n·a) for n repeats), far above the round-off that made it indefinite.

@@ -6,7 +6,7 @@ A learner maps x ∈ R^n_in to y ∈ R^n_out and learns from one (x, y) pair at 
 * ``update(x, y)`` validates both arguments *before* touching any state, so a bad sample raises
   :class:`InputError` and changes nothing.
 * ``get_state()`` returns a plain msgpack-able dict (str keys; int/float/bool/str/bytes/list/dict
-  values; arrays via :func:`service.learners.state.pack_array`) carrying ``learner`` and
+  values; arrays via :func:`ffcomp.service.learners.state.pack_array`) carrying ``learner`` and
   ``format_version``; ``Learner.from_state(state)`` rebuilds a learner whose predictions and later
   learning are identical bit for bit.
 * ``summary()`` is a small JSON-able dict for diagnostics; it always has ``learner``,
@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from service.errors import ConfigError, InputError, StateError
+from ffcomp.service.errors import ConfigError, InputError, StateError
 
 
 class Learner(abc.ABC):

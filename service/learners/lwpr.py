@@ -47,10 +47,10 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners import _lwpr_kernels as K
-from service.learners.base import Learner, check_int, check_number, check_positive_array
-from service.learners.state import pack_array, unpack_array
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import _lwpr_kernels as K
+from ffcomp.service.learners.base import Learner, check_int, check_number, check_positive_array
+from ffcomp.service.learners.state import pack_array, unpack_array
 
 _KERNELS = {"gaussian": K.KERNEL_GAUSSIAN, "bisquare": K.KERNEL_BISQUARE}
 _PRUNE_RULES = {"wider": K.PRUNE_WIDER, "narrower": K.PRUNE_NARROWER}

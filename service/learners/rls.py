@@ -55,9 +55,9 @@ from typing import Any
 import numba
 import numpy as np
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners.base import Learner, check_int, check_number, check_positive
-from service.learners.state import pack_array, unpack_array
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners.base import Learner, check_int, check_number, check_positive
+from ffcomp.service.learners.state import pack_array, unpack_array
 
 FORGETTING_MODES = ("regularised", "exponential")
 

@@ -46,11 +46,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from service.errors import ConfigError, InputError, StateError
-from service.learners import _sogp_kernels as kern
-from service.learners._sogp_repair import repair
-from service.learners.base import Learner, check_int, check_positive
-from service.learners.state import pack_array, unpack_array
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import _sogp_kernels as kern
+from ffcomp.service.learners._sogp_repair import repair
+from ffcomp.service.learners.base import Learner, check_int, check_positive
+from ffcomp.service.learners.state import pack_array, unpack_array
 
 
 # Safe mode: geometric deletion of a BV whose own novelty 1/Q_ii < GEO_RATIO · ε · k*.

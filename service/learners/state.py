@@ -5,7 +5,7 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import StateError
+from ffcomp.service.errors import StateError
 
 
 def pack_array(a: np.ndarray) -> dict[str, Any]:

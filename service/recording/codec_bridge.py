@@ -8,8 +8,8 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Any
 
-import schemas
-from schemas import codec
+from ffcomp import schemas
+from ffcomp.schemas import codec
 
 
 def encode_record(message: dict[str, Any]) -> bytes:

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from service.recording.mcapfile import MESSAGE_FIXED
+from ffcomp.service.recording.mcapfile import MESSAGE_FIXED
 
 QueuedSample = tuple
 """(robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned): what the

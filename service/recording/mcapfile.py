@@ -23,7 +23,7 @@ from mcap.opcode import Opcode
 from mcap.records import (Channel, ChunkIndex, DataEnd, Footer, Header, Metadata, MetadataIndex, Schema,
                           Statistics, SummaryOffset)
 
-from service.recording._chunk_kernels import message_indexes
+from ffcomp.service.recording._chunk_kernels import message_indexes
 
 try:
     import zstandard

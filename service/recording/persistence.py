@@ -33,12 +33,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from service.compensator import Compensator
-from service.hooks import NullRecorder
-from service.recording.records import config_event, robot_event
-from service.recording.writer import McapRecorder
-from service.recovery import recover
-from service.snapshots import Periodic, SnapshotStore
+from ffcomp.service.compensator import Compensator
+from ffcomp.service.hooks import NullRecorder
+from ffcomp.service.recording.records import config_event, robot_event
+from ffcomp.service.recording.writer import McapRecorder
+from ffcomp.service.recovery import recover
+from ffcomp.service.snapshots import Periodic, SnapshotStore
 
 log = logging.getLogger("ffcomp.persistence")
 

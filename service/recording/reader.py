@@ -2,7 +2,7 @@
 
 The seeking reader needs the footer: on a crashed file it finds nothing. So each file is first
 probed with it (a clean file has a summary), then read linearly in file order (the fast pass of
-:mod:`service.recording.linear`, record for record what mcap's NonSeekingReader yields with
+:mod:`ffcomp.service.recording.linear`, record for record what mcap's NonSeekingReader yields with
 log_time_order=False), which is the order the single writer thread wrote: every complete chunk
 is recovered and the torn tail (the chunk that was being written) ends the read with an error
 that is reported, not raised.
@@ -23,8 +23,8 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Footer, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError
 
-from service.recording import codec_bridge, linear
-from service.recording.layout import log_files, parse_topic
+from ffcomp.service.recording import codec_bridge, linear
+from ffcomp.service.recording.layout import log_files, parse_topic
 
 # What a torn or corrupt tail raises inside the mcap package (EndOfFile, RecordLengthLimitExceeded,
 # InvalidMagic are McapErrors; a half chunk fails CRC or decompression; short reads fail struct).

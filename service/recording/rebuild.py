@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from service.compensator import Compensator, CompensatorSettings
-from service.errors import ConfigError, InputError, StateError
-from service.learners import make
-from service.recording.reader import LogRecord
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.errors import ConfigError, InputError, StateError
+from ffcomp.service.learners import make
+from ffcomp.service.recording.reader import LogRecord
 
 
 @dataclass

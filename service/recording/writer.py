@@ -41,12 +41,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.recording import codec_bridge
-from service.recording.framing import frame_samples
-from service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
-from service.recording._chunk_kernels import MESSAGE_HEAD_SIZE, frame_messages, give_back_sequences, take_sequences
-from service.recording.mcapfile import COMPRESSIONS, McapChunkFile
-from service.recording.records import sample_record_of
+from ffcomp.service.recording import codec_bridge
+from ffcomp.service.recording.framing import frame_samples
+from ffcomp.service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
+from ffcomp.service.recording._chunk_kernels import MESSAGE_HEAD_SIZE, frame_messages, give_back_sequences, take_sequences
+from ffcomp.service.recording.mcapfile import COMPRESSIONS, McapChunkFile
+from ffcomp.service.recording.records import sample_record_of
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"

@@ -8,8 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from sim.experiments import malfunction, ramp, timing, tracking
-from sim.experiments.common import Options, write_json
+from ffcomp.sim.experiments import malfunction, ramp, timing, tracking
+from ffcomp.sim.experiments.common import Options, write_json
 
 NAMES = ("tracking", "timing", "malfunction", "ramp", "all")
 
@@ -32,7 +32,7 @@ def main(argv: list[str]) -> int:
     out = args.out or Path("out/experiments") / args.name
     backend = None
     if args.via_server:
-        from sim.remote import ServerBackend  # imports the client only when asked
+        from ffcomp.sim.remote import ServerBackend  # imports the client only when asked
 
         backend = ServerBackend(log_dir=out / "server")
     opts = Options(quick=args.quick, seed=args.seed, out=out)
@@ -69,7 +69,7 @@ def run_named(name: str, opts: Options, page: Path | None = None) -> tuple[list[
 
 
 def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
-    from sim.experiments import results_page
+    from ffcomp.sim.experiments import results_page
 
     out = opts.out
     runtimes: dict[str, float] = {}

@@ -9,9 +9,9 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from sim.loop import IterationLog, run_iteration
-from sim.progress import Progress
-from sim.setups import Backend, Run
+from ffcomp.sim.loop import IterationLog, run_iteration
+from ffcomp.sim.progress import Progress
+from ffcomp.sim.setups import Backend, Run
 
 EXPERIMENT_IDS = {"tracking": 1, "timing": 2, "malfunction": 3, "ramp": 4, "demo": 5}
 

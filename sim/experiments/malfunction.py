@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.experiments.common import Options, drive, md_table, pyplot, seed_for, subsample, write_json
-from sim.metrics import omni_metrics
-from sim.omni import RIGHT_REAR_WHEEL, OmniDisturbance
-from sim.progress import Progress
-from sim.setups import LEARNER_PARAMS, ssl_run
-from sim.trajectories import back_and_forth
+from ffcomp.sim.experiments.common import Options, drive, md_table, pyplot, seed_for, subsample, write_json
+from ffcomp.sim.metrics import omni_metrics
+from ffcomp.sim.omni import RIGHT_REAR_WHEEL, OmniDisturbance
+from ffcomp.sim.progress import Progress
+from ffcomp.sim.setups import LEARNER_PARAMS, ssl_run
+from ffcomp.sim.trajectories import back_and_forth
 
 HEALTHY = OmniDisturbance()
 FAILED = OmniDisturbance(blocked_wheel=RIGHT_REAR_WHEEL, blocked_weight=0.2)

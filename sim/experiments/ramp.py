@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
-from sim.loop import IterationLog
-from sim.metrics import true_interval_velocity, tracked_metrics
-from sim.progress import Progress
-from sim.setups import LEARNER_PARAMS, tracked_run
-from sim.tracked import FLAT, Ramp, TrackedParams
-from sim.trajectories import turn_in_place
+from ffcomp.sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
+from ffcomp.sim.loop import IterationLog
+from ffcomp.sim.metrics import true_interval_velocity, tracked_metrics
+from ffcomp.sim.progress import Progress
+from ffcomp.sim.setups import LEARNER_PARAMS, tracked_run
+from ffcomp.sim.tracked import FLAT, Ramp, TrackedParams
+from ffcomp.sim.trajectories import turn_in_place
 
 # headline: isotropic creep (the paper, §4.2: the tracks slide downhill whatever the orientation)
 RAMP = Ramp(slope_deg=18.0)

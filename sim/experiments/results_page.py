@@ -5,8 +5,8 @@ why a claim does or does not reproduce name the mechanism in the simulator, not 
 """
 from __future__ import annotations
 
-from sim.experiments import malfunction, ramp, timing
-from sim.experiments.common import Options, md_table, reduction
+from ffcomp.sim.experiments import malfunction, ramp, timing
+from ffcomp.sim.experiments.common import Options, md_table, reduction
 
 
 def _verdict(ok: bool | None) -> str:

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sim.experiments import tracking
-from sim.experiments.common import Options, md_table, pyplot, write_json
+from ffcomp.sim.experiments import tracking
+from ffcomp.sim.experiments.common import Options, md_table, pyplot, write_json
 
 LEARNERS = ("lwpr", "sogp", "rls")
 ITERATIONS = (1, 2, 5)

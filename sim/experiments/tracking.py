@@ -10,13 +10,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
-from sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
-from sim.metrics import omni_metrics
-from sim.omni import TRACKING_DISTURBANCE
-from sim.progress import Progress
-from sim.baselines import PDGains
-from sim.setups import LEARNER_PARAMS, ssl_run
-from sim.trajectories import ssl_set
+from ffcomp.sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
+from ffcomp.sim.metrics import omni_metrics
+from ffcomp.sim.omni import TRACKING_DISTURBANCE
+from ffcomp.sim.progress import Progress
+from ffcomp.sim.baselines import PDGains
+from ffcomp.sim.setups import LEARNER_PARAMS, ssl_run
+from ffcomp.sim.trajectories import ssl_set
 
 CONTROLLERS = ("none", "pd", "rls", "lwpr", "sogp")
 TRAJ_ORDER = ("circle", "rectangle", "star")
