@@ -243,6 +243,8 @@ state_vec = vector(1, MAX_STATE)
 error_rms = vector(0, MAX_AXES)
 
 COUNTERS = obj({k: count for k in ("predicts", "observes", "paired", "unpaired", "dropped", "errors")})
+GUARD = nullable(obj({k: error_rms for k in ("gain", "rms_uncompensated", "rms_full_model", "evidence")}))
+CLIPS = obj({k: array_of(count, 0, MAX_AXES) for k in ("error_clipped", "label_clipped", "prediction_clipped")})
 
 # The two messages of the hot path get hand-inlined checks (about 2x faster than the combinators);
 # the generic versions stay as their reference and the property test covers both.
@@ -330,7 +332,7 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
             "settings": open_object, "samples": count, "updates": count, "model_size": count,
             "frozen": boolean, "error_rms": error_rms, "counters": COUNTERS, "learner_summary": open_object,
         },
-        {"compensating": boolean, "recorder": open_object},
+        {"compensating": boolean, "recorder": open_object, "guard": GUARD, "clips": CLIPS},
     ),
     "admin_ack": message(
         {"robot": robot_id, "op": enum(("reset", "freeze", "unfreeze", "snapshot")), "ok": const_true},
@@ -366,7 +368,7 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
             "robot": robot_id, "samples": count, "updates": count, "model_size": count, "frozen": boolean,
             "error_rms": error_rms, "counters": COUNTERS,
         },
-        {"compensating": boolean, "learner_summary": open_object},
+        {"compensating": boolean, "learner_summary": open_object, "guard": GUARD, "clips": CLIPS},
     ),
     "event": message({"event": event_name}, {"message": string, "detail": open_object}),
     "predict_batch_request": message({"requests": robot_map}),

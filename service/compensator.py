@@ -8,11 +8,22 @@ Label      Δv⁺ = Δv_applied(t) − k ⊙ clip(ε, ±error_clip),  clipped to
 The learner sees normalised data: x̃ = s ⊘ input_bounds and ỹ = Δv ⊘ output_bounds (as the
 original ROS code does for every learner), so learner hyper-parameters are dimensionless.
 
+Two optional parts around the learner (both on in the shipped presets):
+
+* a fast linear residual (``residual_lam`` > 0): an RLS with short memory learns what the learner
+  still gets wrong, ỹ − learner(x̃), and its prediction is added to the learner's. The learner keeps
+  its long memory of the non-linear part; the residual follows slow drift (wear, a sagging
+  battery) and steps (a new floor) within a few seconds, and fades as the learner catches up.
+* the do-no-harm guard (``guard``, :mod:`ffcomp.service.guard`): per axis, Δv is scaled by a gain in
+  [0, 1] estimated from the evidence that compensating helps; it replaces the hard switch-on at
+  ``min_samples`` by a ramp and withdraws compensation on an axis where it stops helping.
+
 Pure: no I/O, no clock, no threads. Time alignment (which measurement answers which command)
 is the caller's job (:mod:`ffcomp.service.pairing`).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -21,7 +32,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from ffcomp.service.errors import ConfigError, InputError, StateError
-from ffcomp.service.learners import Learner, from_state
+from ffcomp.service.guard import HarmGuard
+from ffcomp.service.learners import Learner, from_state, make
 from ffcomp.service.learners.base import check_positive_array
 
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
@@ -49,6 +61,15 @@ class CompensatorSettings:
     """force Δv = 0 while v_des is exactly zero (no creep at standstill)"""
     min_samples: int = 500
     """no compensation until the learner has seen this many samples"""
+    guard: bool = True
+    """scale Δv per axis by the do-no-harm guard's gain (service/guard.py); False: apply it whole"""
+    guard_window: float = 500.0
+    """samples in the guard's exponentially weighted evidence window"""
+    guard_z: float = 2.0
+    """how many standard errors below its estimate the guard's gain is taken (0: the estimate)"""
+    residual_lam: float = 0.0
+    """forgetting factor λ of the fast linear residual stacked on the learner (memory ≈ 1/(1 − λ)
+    samples); 0 = no residual"""
 
     @property
     def n_in(self) -> int:
@@ -79,12 +100,20 @@ class CompensatorSettings:
             raise ConfigError(f"n_extra must be a non-negative integer, got {self.n_extra!r}")
         if not isinstance(self.min_samples, int) or isinstance(self.min_samples, bool) or self.min_samples < 0:
             raise ConfigError(f"min_samples must be a non-negative integer, got {self.min_samples!r}")
-        for name in ("use_acc", "zero_if_v_des_zero"):
+        for name in ("use_acc", "zero_if_v_des_zero", "guard"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_positive_array("input_bounds", self.input_bounds, (self.n_in,))
         check_positive_array("output_bounds", self.output_bounds, (self.n_axes,))
         check_positive_array("error_clip", self.error_clip, (self.n_axes,))
+        for name in ("guard_window", "guard_z", "residual_lam"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"{name} must be a finite number, got {v!r}")
+        if self.guard_window < 1 or self.guard_z < 0:
+            raise ConfigError(f"guard_window must be >= 1 and guard_z >= 0, got {self.guard_window!r}, {self.guard_z!r}")
+        if not 0.0 <= self.residual_lam < 1.0:
+            raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
         if (k >= 2).any():  # the error contracts by |1 − k·G| per pass: k = 2 never converges (G = 1)
             raise ConfigError(f"k must be in (0, 2) per axis (the label iteration diverges beyond), got {self.k!r}")
@@ -119,6 +148,22 @@ class _Stats:
     err_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     err_count: int = 0
     n_nonfinite: int = 0
+    error_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """per axis: learned samples whose |ε| exceeded error_clip"""
+    label_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """per axis: labels cut to the output bound"""
+    prediction_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """per axis: samples whose model prediction (scored before learning) lay beyond the output bound"""
+
+    @classmethod
+    def fresh(cls, n_axes: int) -> "_Stats":
+        z = lambda: np.zeros(n_axes, dtype=np.int64)  # noqa: E731
+        return cls(err_ms=np.zeros(n_axes), error_clipped=z(), label_clipped=z(), prediction_clipped=z())
+
+    def copy(self) -> "_Stats":
+        return dataclasses.replace(self, err_ms=self.err_ms.copy(), error_clipped=self.error_clipped.copy(),
+                                   label_clipped=self.label_clipped.copy(),
+                                   prediction_clipped=self.prediction_clipped.copy())
 
 
 class Compensator:
@@ -140,7 +185,26 @@ class Compensator:
         self._err_clip = check_positive_array("error_clip", s.error_clip, (s.n_axes,))
         self._k = check_positive_array("k", s.k, (s.n_axes,))
         self._zeros = np.zeros(s.n_axes)
-        self._stats = _Stats(err_ms=np.zeros(s.n_axes))
+        self._stats = _Stats.fresh(s.n_axes)
+        self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z) if s.guard else None
+        self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
+
+    def copy(self) -> "Compensator":
+        """A copy that shares nothing mutable with this one (settings and bound vectors are never
+        mutated and stay shared)."""
+        out = copy.copy(self)
+        out.learner = self.learner.copy()
+        out.residual = self.residual.copy() if self.residual is not None else None
+        out.guard = self.guard.copy() if self.guard is not None else None
+        out._stats = self._stats.copy()
+        return out
+
+    def _model(self, x: np.ndarray) -> np.ndarray:
+        """The model's normalised prediction: the learner plus the residual."""
+        y = self.learner.predict(x)
+        if self.residual is not None:
+            y = y + self.residual.predict(x)
+        return y
 
     # ------------------------------------------------------------------ inputs
     def state_of(self, v_des: Any, a_des: Any = None, extra: Any = None) -> np.ndarray:
@@ -170,7 +234,7 @@ class Compensator:
         # any() on the list: ndarray.any() costs ~5 us of Python-level overhead on the hot path
         if not self.trained or (s.zero_if_v_des_zero and not any(v_des.tolist())):
             return Prediction(self._zeros.copy(), v_des.copy(), state, False)
-        dv = self.learner.predict(state / self._in_bounds) * self._out_bounds
+        dv = self._model(state / self._in_bounds) * self._out_bounds
         if not math.isfinite(sum(dv.tolist())):
             # A learner gone numerically bad must never reach the robot: fall back to v_des.
             self._stats.n_nonfinite += 1
@@ -178,6 +242,8 @@ class Compensator:
         # = np.clip(dv, -ob, ob, out=dv), bit for bit, without np.clip's ~8 us wrapper overhead
         np.maximum(dv, -self._out_bounds, out=dv)
         np.minimum(dv, self._out_bounds, out=dv)
+        if self.guard is not None:
+            dv *= self.guard.gain
         return Prediction(dv, v_des + dv, state, True)
 
     def predict_lists(self, state: np.ndarray) -> tuple[list[float], list[float], bool]:
@@ -192,11 +258,13 @@ class Compensator:
         if not self.trained or (s.zero_if_v_des_zero and not any(v_des)):
             return [0.0] * n, v_des, False
         bounds = self._out_list
-        dv = [y * b for y, b in zip(self.learner.predict(state / self._in_bounds).tolist(), bounds)]
+        dv = [y * b for y, b in zip(self._model(state / self._in_bounds).tolist(), bounds)]
         if not math.isfinite(sum(dv)):
             self._stats.n_nonfinite += 1  # as predict_state: never send a non-finite Δv
             return [0.0] * n, v_des, False
         dv = [b if d > b else (-b if d < -b else d) for d, b in zip(dv, bounds)]
+        if self.guard is not None:
+            dv = [d * g for d, g in zip(dv, self.guard.gain_list)]
         return dv, [v + d for v, d in zip(v_des, dv)], True
 
     # ------------------------------------------------------------------ learn
@@ -214,21 +282,45 @@ class Compensator:
         dva = _checked(delta_v_applied, s.n_axes, "delta_v_applied")
         vm = _checked(v_meas, s.n_axes, "v_meas")
         lab, err = self.label(dva, st[: s.n_axes], vm)
+        x = st / self._in_bounds
+        y = lab / self._out_bounds
+        # the model's prediction for this state before it learns the sample (prequential): the
+        # guard's evidence
+        p = self._model(x) if self.guard is not None and not self.frozen else None
         if self.frozen:
             self._stats.n_frozen_skipped += 1
         else:
             # The learner may still refuse the sample (e.g. RLS: magnitudes beyond 1e100), so the
             # statistics are touched only after it accepted: a refused sample changes nothing.
-            self.learner.update(st / self._in_bounds, lab / self._out_bounds)
+            self._update_model(x, y)
             self._stats.n_learned += 1
-        self._track_error(err)
+        self._track_error(err, lab)
+        # frozen means the whole compensation stays as it is: the guard's gains too
+        if p is not None and np.isfinite(p).all() and not self.frozen:
+            self._track_prediction(p)
+            moving = not (s.zero_if_v_des_zero and not any(st[: s.n_axes].tolist()))
+            self.guard.observe((err - dva) / self._out_bounds, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving))
         return LearnResult(lab, err, not self.frozen)
 
-    def _track_error(self, err: np.ndarray) -> None:
+    def _update_model(self, x: np.ndarray, y: np.ndarray) -> None:
+        """The learner learns (x, y); the residual learns what the learner got wrong before."""
+        if self.residual is None:
+            self.learner.update(x, y)
+            return
+        before = self.learner.predict(x)
+        self.learner.update(x, y)
+        self.residual.update(x, y - before)
+
+    def _track_error(self, err: np.ndarray, lab: np.ndarray) -> None:
         st = self._stats
         st.err_count += 1
         a = 1.0 / min(st.err_count, _ERR_WINDOW)
         st.err_ms += a * (err * err - st.err_ms)
+        st.error_clipped += np.abs(err) > self._err_clip
+        st.label_clipped += np.abs(lab) >= self._out_bounds
+
+    def _track_prediction(self, p: np.ndarray) -> None:
+        self._stats.prediction_clipped += np.abs(p) > 1.0
 
     # ------------------------------------------------------------------ admin
     @property
@@ -254,7 +346,16 @@ class Compensator:
     def reset(self) -> None:
         """Forget the model and the counters; settings and freeze flag stay."""
         self.learner.reset()
-        self._stats = _Stats(err_ms=np.zeros(self.settings.n_axes))
+        if self.residual is not None:
+            self.residual.reset()
+        if self.guard is not None:
+            self.guard.reset()
+        self._stats = _Stats.fresh(self.settings.n_axes)
+
+    def clip_counts(self) -> dict[str, list[int]]:
+        st = self._stats
+        return {"error_clipped": st.error_clipped.tolist(), "label_clipped": st.label_clipped.tolist(),
+                "prediction_clipped": st.prediction_clipped.tolist()}
 
     def summary(self) -> dict[str, Any]:
         st = self._stats
@@ -266,12 +367,15 @@ class Compensator:
             "frozen_skipped": st.n_frozen_skipped,
             "nonfinite_predictions": st.n_nonfinite,
             "error_rms": self.error_rms,
+            "guard": self.guard.summary() if self.guard is not None else None,
+            "residual": self.residual is not None,
+            "clips": self.clip_counts(),
         }
 
     def get_state(self) -> dict[str, Any]:
         st = self._stats
         return {
-            "format_version": 1,
+            "format_version": 2,
             "settings": self.settings.to_dict(),
             "frozen": self.frozen,
             "n_learned": st.n_learned,
@@ -279,13 +383,19 @@ class Compensator:
             "err_ms": st.err_ms.tolist(),
             "err_count": st.err_count,
             "learner": self.learner.get_state(),
+            "residual": self.residual.get_state() if self.residual is not None else None,
+            "guard": self.guard.get_state() if self.guard is not None else None,
+            "clips": self.clip_counts(),
         }
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> "Compensator":
         try:
-            if state.get("format_version") != 1:
-                raise StateError(f"compensator state format_version {state.get('format_version')!r} unsupported")
+            version = state.get("format_version")
+            if version not in (1, 2):
+                raise StateError(f"compensator state format_version {version!r} unsupported")
+            # version 1 (before the guard and the residual): its settings take today's defaults for
+            # the new fields, and the guard starts without evidence
             comp = cls(from_state(state["learner"]), CompensatorSettings.from_dict(state["settings"]))
             comp.frozen = bool(state["frozen"])
             try:
@@ -296,13 +406,27 @@ class Compensator:
             if not ok:
                 raise StateError(f"compensator err_ms must be {comp.settings.n_axes} finite numbers, "
                                  f"got {state['err_ms']!r:.80}")
-            comp._stats = _Stats(
-                n_learned=int(state["n_learned"]),
-                n_frozen_skipped=int(state["n_frozen_skipped"]),
-                err_ms=err_ms,
-                err_count=int(state["err_count"]),
-            )
-        except (KeyError, TypeError, AttributeError) as exc:
+            stats = _Stats.fresh(comp.settings.n_axes)
+            stats.n_learned = int(state["n_learned"])
+            stats.n_frozen_skipped = int(state["n_frozen_skipped"])
+            stats.err_ms = err_ms
+            stats.err_count = int(state["err_count"])
+            if version == 2:
+                for name, counts in state["clips"].items():
+                    arr = np.asarray(counts, dtype=np.int64)
+                    if name not in ("error_clipped", "label_clipped", "prediction_clipped") or arr.shape != (comp.settings.n_axes,):
+                        raise StateError(f"compensator clips.{name!r:.40} must be {comp.settings.n_axes} counts")
+                    setattr(stats, name, arr)
+                if (state["residual"] is None) != (comp.residual is None):
+                    raise StateError("compensator residual state does not match settings.residual_lam")
+                if comp.residual is not None:
+                    comp.residual = from_state(state["residual"])
+                if (state["guard"] is None) != (comp.guard is None):
+                    raise StateError("compensator guard state does not match settings.guard")
+                if comp.guard is not None:
+                    comp.guard.set_state(state["guard"])
+            comp._stats = stats
+        except (KeyError, TypeError, AttributeError, ValueError) as exc:
             raise StateError(f"cannot restore compensator state: {exc}") from exc
         return comp
 

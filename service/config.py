@@ -179,8 +179,12 @@ def _robot_class(name: str, t: dict[str, Any]) -> RobotClass:
         raise ConfigError(f"{path}.learner: missing (one of {', '.join(sorted(REGISTRY))}), or give a preset")
     if not isinstance(learner, str) or learner not in REGISTRY:
         raise ConfigError(f"{path}.learner: {learner!r} is not a learner; known: {', '.join(sorted(REGISTRY))}")
-    # A preset's params belong to its learner: switching learner starts from that learner's defaults.
-    params = dict(base.get("params", {})) if learner == base.get("learner") else {}
+    # A preset's params belong to its learner; for another learner the preset may name its own
+    # (learner_params.<name>), else that learner's defaults.
+    if learner == base.get("learner"):
+        params = dict(base.get("params", {}))
+    else:
+        params = dict(base.get("learner_params", {}).get(learner, {}))
     params.update(_table(t, "params", path))
     known_params = learner_params(learner)
     unknown = sorted(set(params) - set(known_params))
@@ -208,6 +212,24 @@ def _robot_class(name: str, t: dict[str, Any]) -> RobotClass:
     except (ConfigError, TypeError, ValueError) as exc:
         raise ConfigError(f"{path}.params: {exc}") from None
     return cls
+
+
+def preset_class(preset_name: str, learner: str | None = None, *, params: dict[str, Any] | None = None,
+                 settings: dict[str, Any] | None = None, name: str | None = None) -> RobotClass:
+    """The robot class a fleet file gets from ``[classes.NAME] preset = preset_name`` (optionally
+    with ``learner``, ``params`` and ``settings`` over it): what the experiments and the demo run."""
+    t: dict[str, Any] = {"preset": preset_name}
+    if learner is not None:
+        t["learner"] = learner
+    if params:
+        t["params"] = dict(params)
+    if settings:
+        t["settings"] = dict(settings)
+    cls_name = name or f"{preset_name}_{learner or 'preset'}".replace(".", "_")
+    try:
+        return _robot_class(cls_name, t)
+    except ConfigError as exc:
+        raise ConfigError(f"preset {preset_name}: {exc}") from None
 
 
 def _server(t: dict[str, Any]) -> ServerSettings:

@@ -47,16 +47,8 @@ class PublishedModel:
 
 
 def private_copy(comp: Compensator) -> Compensator:
-    """A copy that shares nothing mutable with ``comp``: the learner (Learner.copy) and the stats.
-
-    Cheaper than deepcopy of the compensator: settings and the bound vectors are never mutated
-    and stay shared.
-    """
-    out = copy.copy(comp)
-    out.learner = comp.learner.copy()
-    st = comp._stats  # noqa: SLF001 - the running error statistic: its array is updated in place
-    out._stats = dataclasses.replace(st, err_ms=st.err_ms.copy())
-    return out
+    """A copy that shares nothing mutable with ``comp`` (Compensator.copy)."""
+    return comp.copy()
 
 
 SUMMARY_REFRESH = 5.0  # s: how old the learner part of a summary record may be
@@ -154,6 +146,7 @@ class RobotSlot:
             "model_size": pub.model_size, "frozen": pub.frozen,
             "compensating": comp.trained, "error_rms": comp.error_rms,
             "counters": self.counters.as_dict(), "learner_summary": _jsonable(pub.learner_summary),
+            **_guard_fields(comp),
         }
 
     def info_message(self) -> dict[str, Any]:
@@ -166,6 +159,7 @@ class RobotSlot:
             "compensating": bool(s["compensating"]),
             "error_rms": [float(x) for x in s["error_rms"]], "counters": self.counters.as_dict(),
             "learner_summary": _jsonable(s["learner"]),
+            **_guard_fields(pub.comp),
         }
 
     def fleet_entry(self) -> dict[str, Any]:
@@ -216,6 +210,11 @@ def check_observe(cls: RobotClass, robot: str, obs: dict[str, Any]) -> None:
 def _length_error(cls: RobotClass, robot: str, name: str, want: int, got: int, msg: dict[str, Any]) -> MessageError:
     return MessageError("bad_field", f"field {name} must have {want} values for robot {robot} "
                         f"(class {cls.name}), has {got}", field=name, seq=msg.get("seq"))
+
+
+def _guard_fields(comp: Compensator) -> dict[str, Any]:
+    """The guard's state and the clip counters, as admin/info and the summary records carry them."""
+    return {"guard": comp.guard.summary() if comp.guard is not None else None, "clips": comp.clip_counts()}
 
 
 def _jsonable(obj: Any) -> Any:

@@ -179,6 +179,8 @@ class LocalCompensation:
             "unpaired": self._unpaired,
             "model_size": summary.get("model_size"),
             "samples": self.compensator.learner_samples,
+            "guard": self.compensator.guard.summary() if self.compensator.guard is not None else None,
+            "clips": self.compensator.clip_counts(),
         }
         self._reset_stats()
         return out

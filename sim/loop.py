@@ -218,7 +218,7 @@ class IterationRunner:
         tr = driver.traj
         self.robot, self.driver, self.comp, self.t0, self.learning = robot, driver, comp, t0, learning
         self.dt = tr.dt
-        self.n = max(n_ticks or 0, tr.n + int(math.ceil(tail / tr.dt)))
+        self.n = max(n_ticks or 0, self.ticks_for(tr, tail))
         axes = self.axes = driver.n_axes
         if start_pose is None:
             start_pose = (float(tr.pos[0, 0]), float(tr.pos[0, 1]), float(tr.heading[0]))
@@ -233,6 +233,11 @@ class IterationRunner:
         self.fb_log = np.empty((n, axes))
         self.pose_log = np.empty((n + 1, 3))
         self.k = 0
+
+    @staticmethod
+    def ticks_for(traj: Trajectory, tail: float = 0.6) -> int:
+        """Ticks one pass of ``traj`` takes, the standstill ``tail`` included."""
+        return traj.n + int(math.ceil(tail / traj.dt))
 
     @property
     def done(self) -> bool:

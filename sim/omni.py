@@ -10,7 +10,7 @@ Plant pipeline per 1 ms physics substep (the command is held over one 10 ms cont
       wheel is blocked/dragging) ──▶ direction-dependent slip η ──▶ rotational non-linearity
       ──▶ pose integration.
 
-Numbers and their sources: ../shared/reference/sim_facts.md §2 and table A (copied facts only).
+Numbers and their sources: docs/sim_facts.md.
 The per-substep loop uses plain floats: on 3- and 4-vectors numpy's per-call overhead would cost
 more than the arithmetic.
 """
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -70,6 +70,9 @@ class OmniDisturbance:
     """index of a wheel whose motor is dead (its speed is held at 0)"""
     blocked_weight: float = 0.2
     """how hard the dead wheel drags the body: 0 = free rolling (no effect), 1 = as a driven wheel"""
+    slip_per_speed: float = 0.0
+    """speed-dependent slip: the translational efficiency falls by this fraction per m/s of ground
+    speed, η_xy ·= max(0, 1 − slip_per_speed·|v_xy|) (the faster, the more the wheels slip)"""
 
     def healthy(self) -> "OmniDisturbance":
         """The same robot with the failed wheel reconnected."""
@@ -108,29 +111,41 @@ class OmniParams:
 
 
 class OmniRobot:
-    """The physical robot: holds the true pose and wheel speeds; no delays, no sensing."""
+    """The physical robot: holds the true pose and wheel speeds; no delays, no sensing.
+
+    ``schedule`` (optional, see :mod:`ffcomp.sim.schedules`) changes the disturbance while the robot
+    drives: before every tick the plant asks it for the disturbance at its driven time ``t_driven``
+    (seconds of ticks stepped since construction; ``reset`` moves the robot, not the clock).
+    """
 
     n_axes = 3
 
-    def __init__(self, params: OmniParams | None = None) -> None:
+    def __init__(self, params: OmniParams | None = None, schedule: Callable[[float], OmniDisturbance] | None = None) -> None:
         self.params = params or OmniParams()
         p = self.params
         self._D = wheel_matrix(p.angles_deg, p.contact_radius)
         self._Dl = self._D.tolist()
         self._h = p.dt / p.substeps
         self._lag = 1.0 - math.exp(-self._h / p.motor_tau) if p.motor_tau > 0 else 1.0
-        self.set_disturbance(p.disturbance)
+        self._M_key: tuple | None = None
+        self.schedule = schedule
+        self.t_driven = 0.0
+        self.set_disturbance(schedule(0.0) if schedule is not None else p.disturbance)
         self.reset()
 
     # ----------------------------------------------------------------------- configuration
     def set_disturbance(self, dist: OmniDisturbance) -> None:
         """Change the robot (e.g. a wheel fails or is repaired) without moving it."""
         self.disturbance = dist
+        key = (dist.blocked_wheel, dist.blocked_weight)
+        if key == self._M_key:  # a schedule changes gains every tick: keep the solve for wheel changes
+            return
         weights = None
         if dist.blocked_wheel is not None:
             weights = [1.0] * len(self._Dl)
             weights[dist.blocked_wheel] = dist.blocked_weight
         self._M = forward_matrix(self._D, weights).tolist()
+        self._M_key = key
 
     def reset(self, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> None:
         self.x, self.y, self.theta = float(x), float(y), float(theta)
@@ -145,6 +160,9 @@ class OmniRobot:
     # ----------------------------------------------------------------------- physics
     def step(self, cmd: Sequence[float]) -> None:
         """Advance one control tick with the local velocity command (vx, vy, ω) held."""
+        if self.schedule is not None:
+            self.set_disturbance(self.schedule(self.t_driven))
+        self.t_driven += self.params.dt
         p, d = self.params, self.disturbance
         h, lag = self._h, self._lag
         r = p.wheel_radius
@@ -177,6 +195,9 @@ class OmniRobot:
             w = sum(M[2][i] * wheels[i] for i in range(4))
             vx *= d.slip_x
             vy *= d.slip_y_forward if vy > 0 else d.slip_y_backward
+            if d.slip_per_speed:
+                eta = max(0.0, 1.0 - d.slip_per_speed * math.hypot(vx, vy))
+                vx, vy = vx * eta, vy * eta
             w = w * d.slip_w + d.w_from_vy2 * vy * vy + d.w_from_vxvy * vx * vy
             # pose (semi-implicit: heading first, then translate in the new heading)
             th += w * h
@@ -203,5 +224,8 @@ def body_velocity(cmd: Sequence[float], dist: OmniDisturbance, params: OmniParam
     vx, vy, w = M @ (target * p.wheel_radius)
     vx *= dist.slip_x
     vy *= dist.slip_y_forward if vy > 0 else dist.slip_y_backward
+    if dist.slip_per_speed:
+        eta = max(0.0, 1.0 - dist.slip_per_speed * math.hypot(vx, vy))
+        vx, vy = vx * eta, vy * eta
     w = w * dist.slip_w + dist.w_from_vy2 * vy * vy + dist.w_from_vxvy * vx * vy
     return np.array([vx, vy, w])

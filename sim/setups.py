@@ -1,20 +1,19 @@
-"""The two robots as the experiments use them: plant, link, sensing, compensator and learner settings.
+"""The two robots as the experiments use them: plant, link, sensing, and the compensation.
 
-Learner settings follow the original implementation (reference affw_original.md / sim_facts.md):
-the SSL runs use the README variant of the LWPR settings (init_D 50, w_gen 0.1, min 800 samples),
-the tracked robot the final Hector config (init_D 100, w_gen 0.2, min 500 samples); both with
-init_alpha 250, meta learning on (rate 250), penalty 1e-6, λ 0.999 → 0.9999 (τ 0.9999).
-SOGP: RBF l = 0.5, amplitude 1, noise 0.1, ε = 1e-3, capacity 100. RLS: δ = 1, λ = 0.999.
+The compensation is what users get: the shipped presets (``ffcomp.service.presets``: ``ssl_omni``
+for the SSL robot, ``tracked`` for the tracked one), with the learner chosen by the controller's
+name. A few controllers change a setting to reproduce a claim of the paper or to show an option;
+:data:`VARIANTS` lists each with its reason, and every experiment's JSON carries them.
 """
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from ffcomp.service.compensator import Compensator, CompensatorSettings
-from ffcomp.service.learners import make
+from ffcomp.service.config import RobotClass, preset_class
 from ffcomp.sim.ai import Compensation, LocalCompensation, NoCompensation
 from ffcomp.sim.baselines import PDFeedback, PDGains
 from ffcomp.sim.loop import OmniDriver, RobotSide, TrackedDriver
@@ -24,52 +23,67 @@ from ffcomp.sim.trajectories import Trajectory
 
 LEARNERS = ("lwpr", "sogp", "rls")
 BASELINES = ("none", "pd")
+PRESETS = {"ssl": "ssl_omni", "tracked": "tracked"}
 
-_LWPR_COMMON = dict(init_alpha=250.0, meta=True, meta_rate=250.0, penalty=1e-6, update_D=True,
-                    init_lambda=0.999, final_lambda=0.9999, tau_lambda=0.9999)
 
-LEARNER_PARAMS: dict[str, dict[str, dict[str, Any]]] = {
-    "ssl": {
-        "lwpr": dict(init_D=50.0, w_gen=0.1, **_LWPR_COMMON),
-        "sogp": dict(length_scale=0.5, amplitude=1.0, noise=0.1, epsilon=1e-3, capacity=100),
-        # the paper tuned LWPR's forgetting for the malfunction run: λ held at 0.99 (memory ≈ 100 updates per RF)
-        "lwpr_fast": dict(init_D=50.0, w_gen=0.1, **{**_LWPR_COMMON, "init_lambda": 0.99, "final_lambda": 0.99}),
-        # SOGP's optional forgetting (not in the paper): C ← (1 − ρ)·C per update, memory ≈ 2000 updates
-        "sogp_forget": dict(length_scale=0.5, amplitude=1.0, noise=0.1, epsilon=1e-3, capacity=100, forgetting=5e-4),
-        "rls": dict(lam=0.999, delta=1.0),
-        # RLS exactly as OTL ships it: exponential forgetting with its code default λ = 0.99 (the SSL
-        # configuration of the paper is not public; the Hector one used 0.999)
-        "rls_otl": dict(lam=0.99, delta=1.0, forgetting="exponential"),
-    },
-    "tracked": {
-        "lwpr": dict(init_D=100.0, w_gen=0.2, **_LWPR_COMMON),
-        "sogp": dict(length_scale=0.5, amplitude=1.0, noise=0.1, epsilon=1e-3, capacity=100),
-        "rls": dict(lam=0.999, delta=1.0),
-    },
+@dataclass(frozen=True)
+class Variant:
+    learner: str
+    params: dict[str, Any]
+    why: str
+
+
+#: controllers that change a preset's learner parameters, and why
+VARIANTS: dict[str, Variant] = {
+    "lwpr_fast": Variant("lwpr", {"init_lambda": 0.99, "final_lambda": 0.99},
+                         "the paper tuned LWPR's forgetting for the malfunction run: λ held at 0.99"),
+    "sogp_forget": Variant("sogp", {"forgetting": 5e-4},
+                           "SOGP's optional forgetting (not in the paper), memory ≈ 2000 updates"),
+    "rls_otl": Variant("rls", {"lam": 0.99, "delta": 1.0, "forgetting": "exponential"},
+                       "RLS exactly as OTL ships it: exponential forgetting, its code default λ = 0.99"),
 }
 
 
 def learner_kind(controller: str) -> str:
-    """Registry name behind a controller label ("sogp_forget" → "sogp", "rls_otl" → "rls")."""
-    return controller.split("_")[0]
+    """Registry name behind a controller label ("sogp_forget" → "sogp")."""
+    return VARIANTS[controller].learner if controller in VARIANTS else controller
 
 
-def ssl_settings() -> CompensatorSettings:
-    # inputs (vx, vy, ω, ax, ay, α) bounds ≈ the TIGERs limits; outputs ±(1, 1, 5); ε clipped to
-    # the output bounds (the original clipped at ±1 per axis, which would cut the ω errors here)
-    return CompensatorSettings(
-        n_axes=3, use_acc=True, n_extra=0, input_bounds=[2.0, 2.0, 10.0, 3.0, 3.0, 50.0],
-        output_bounds=[1.0, 1.0, 5.0], error_clip=[1.0, 1.0, 5.0], k=1.0, zero_if_v_des_zero=True,
-        min_samples=800,
-    )
+def controller_class(robot: str, controller: str, use_imu: bool = True) -> RobotClass:
+    """The robot class a learning controller runs with: the robot's preset, its learner, and the
+    variant's parameters if it is one. The tracked robot without IMU drops the preset's two extra
+    inputs (roll, pitch) and their bounds: the ramp experiment compares both."""
+    preset = PRESETS[robot]
+    v = VARIANTS.get(controller)
+    learner = v.learner if v else controller
+    base = preset_class(preset, learner)
+    settings = None
+    if robot == "tracked" and not use_imu:
+        s = base.settings
+        settings = {"n_extra": 0, "input_bounds": list(np.asarray(s.input_bounds, dtype=float)[: s.n_in - s.n_extra])}
+    params = {**base.params, **v.params} if v else None
+    if params is None and settings is None:
+        return base
+    return preset_class(preset, learner, params=params, settings=settings,
+                        name=f"{robot}_{controller}{'' if use_imu or robot != 'tracked' else '_noimu'}")
 
 
-def tracked_settings(use_imu: bool) -> CompensatorSettings:
-    return CompensatorSettings(
-        n_axes=2, use_acc=True, n_extra=2 if use_imu else 0,
-        input_bounds=[0.5, 0.5, 1.0, 1.0] + ([1.0, 1.0] if use_imu else []),
-        output_bounds=[0.3, 0.5], error_clip=[0.3, 0.5], k=1.0, zero_if_v_des_zero=True, min_samples=500,
-    )
+def describe_controllers(robot: str, controllers, use_imu: bool = True) -> dict[str, Any]:
+    """For an experiment's JSON: per learning controller its preset, learner, params and settings,
+    and what it changes against the preset (with the reason)."""
+    out: dict[str, Any] = {}
+    for c in controllers:
+        if c in BASELINES:
+            continue
+        cls = controller_class(robot, c, use_imu)
+        out[c] = {"preset": PRESETS[robot], **cls.config_dict(),
+                  "deviation": ({"params": VARIANTS[c].params, "why": VARIANTS[c].why} if c in VARIANTS else None)}
+    return out
+
+
+def seed_sequence(seed: int, scenario: str, *keys: int) -> np.random.SeedSequence:
+    """Independent, reproducible streams per (seed, scenario name, case) for any scenario."""
+    return np.random.SeedSequence([seed, zlib.crc32(scenario.encode()), *keys])
 
 
 @dataclass(frozen=True)
@@ -106,10 +120,9 @@ class Backend:
 
     name = "in-process"
 
-    def compensation(self, robot_id: str, learner: str, params: dict, settings: CompensatorSettings,
-                     tau: float, tolerance: float) -> Compensation:
-        comp = Compensator(make(learner, settings.n_in, settings.n_axes, **params), settings)
-        return LocalCompensation(comp, tau, tolerance)
+    def compensation(self, robot_id: str, cls: RobotClass) -> Compensation:
+        """A robot's compensation as the robot class configures it (learner, settings, τ, tolerance)."""
+        return LocalCompensation(cls.make_compensator(), cls.tau, cls.tolerance, history=max(cls.history, 4096))
 
     def close(self) -> None:
         pass
@@ -126,12 +139,19 @@ class Run:
 
 
 def ssl_run(
-    controller: str, traj: Trajectory, disturbance: OmniDisturbance, seed: int | np.random.SeedSequence,
+    controller: str, traj: Trajectory, disturbance: OmniDisturbance | None, seed: int | np.random.SeedSequence,
     backend: Backend | None = None, robot_id: str = "ssl0", link: SSLLink = SSLLink(),
-    pd_gains: PDGains = PDGains(), heading_gain: float = 3.0,
+    pd_gains: PDGains = PDGains(), heading_gain: float = 3.0, plant: OmniRobot | None = None,
+    robot_class: RobotClass | None = None,
 ) -> Run:
+    """One SSL robot under ``controller``. ``plant`` replaces the robot built from ``disturbance``
+    (e.g. one with a schedule: :mod:`ffcomp.sim.schedules`); its dt must be the trajectory's.
+    ``robot_class`` replaces the controller's preset class (any learner configuration)."""
     rng = np.random.default_rng(seed)
-    plant = OmniRobot(OmniParams(dt=traj.dt, disturbance=disturbance))
+    if plant is None:
+        plant = OmniRobot(OmniParams(dt=traj.dt, disturbance=disturbance or OmniDisturbance()))
+    elif abs(plant.params.dt - traj.dt) > 1e-12:
+        raise ValueError(f"plant dt {plant.params.dt} differs from the trajectory's {traj.dt}")
     n_cmd, n_meas = round(link.cmd_delay / traj.dt), round(link.meas_delay / traj.dt)
     robot = RobotSide(plant, traj.dt, n_cmd, n_meas, rng, link.sigma_xy, link.sigma_theta)
     feedback = PDFeedback(traj, link.tau, pd_gains) if controller == "pd" else None
@@ -140,8 +160,7 @@ def ssl_run(
         comp: Compensation = NoCompensation()
     else:
         backend = backend or Backend()
-        comp = backend.compensation(robot_id, learner_kind(controller), LEARNER_PARAMS["ssl"][controller],
-                                    ssl_settings(), link.tau, 0.5 * traj.dt)
+        comp = backend.compensation(robot_id, robot_class or controller_class("ssl", controller))
     return Run(robot, driver, comp, plant)
 
 
@@ -161,6 +180,5 @@ def tracked_run(
         comp: Compensation = NoCompensation()
     else:
         backend = backend or Backend()
-        comp = backend.compensation(robot_id, learner_kind(controller), LEARNER_PARAMS["tracked"][controller],
-                                    tracked_settings(use_imu), link.tau, 0.5 * traj.dt)
+        comp = backend.compensation(robot_id, controller_class("tracked", controller, use_imu))
     return Run(robot, driver, comp, plant)

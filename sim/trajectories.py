@@ -80,6 +80,51 @@ def _sample_path(name: str, pts: np.ndarray, v_cap: np.ndarray, acc: float, dt: 
     return Trajectory(name, dt, pos, np.zeros(n), vel, np.zeros(n))
 
 
+def from_path(
+    points, *, name: str = "path", v_max: float = 2.0, acc: float = 3.0, a_lat: float = 2.5,
+    stop_angle_deg: float = 45.0, closed: bool = False, laps: int = 1, dt: float = 0.01, ds: float = 0.002,
+) -> Trajectory:
+    """A trajectory along any path: the points (N, 2), in metres, resampled every ~``ds`` along the
+    arc length, driven time-optimally from rest to rest under the limits (speed ``v_max``,
+    acceleration ``acc``, lateral acceleration ``a_lat`` on curves: v ≤ √(a_lat·ρ)), with a full
+    stop where the path turns by more than ``stop_angle_deg`` at one point (a corner). ``closed``
+    joins the last point to the first; ``laps`` drives a closed path that many times. Heading fixed.
+    """
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+        raise ValueError(f"points must be (N >= 2, 2), got shape {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError("points must be finite")
+    if min(v_max, acc, a_lat, dt, ds) <= 0 or laps < 1:
+        raise ValueError("v_max, acc, a_lat, dt and ds must be > 0 and laps >= 1")
+    if closed:
+        pts = np.vstack([pts] * laps + [pts[:1]])
+    elif laps != 1:
+        raise ValueError("laps > 1 needs a closed path")
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-12])
+    verts = pts[keep]
+    if len(verts) < 2:
+        raise ValueError("the path has no length")
+    # turning angle at each interior vertex: corners are where the robot must stop
+    seg = np.diff(verts, axis=0)
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    turn = np.abs((np.diff(heading) + math.pi) % (2 * math.pi) - math.pi)
+    corner = np.concatenate([[False], turn > math.radians(stop_angle_deg), [False]])
+    dense, is_vertex = _densify(verts, ds)
+    vertex_idx = np.flatnonzero(is_vertex)
+    stop = np.zeros(len(dense), dtype=bool)
+    stop[vertex_idx[corner]] = True
+    # curvature from three consecutive dense points (Menger): κ = 4·area / (|ab|·|bc|·|ca|)
+    a, b, c = dense[:-2], dense[1:-1], dense[2:]
+    cross = np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    denom = (np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - b, axis=1) * np.linalg.norm(c - a, axis=1))
+    kappa = np.concatenate([[0.0], 2.0 * cross / np.maximum(denom, 1e-15), [0.0]])
+    v_cap = np.minimum(v_max, np.sqrt(a_lat / np.maximum(kappa, 1e-9)))
+    v_cap[stop] = 0.0
+    step = float(np.linalg.norm(np.diff(dense, axis=0), axis=1).mean())
+    return _sample_path(name, dense - dense[0], v_cap, acc, dt, step)
+
+
 def _densify(vertices: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
     """Points every ~ds along a polyline, and a mask of the original vertices."""
     pts, is_vertex = [vertices[0]], [True]
@@ -175,6 +220,15 @@ def turn_in_place(angle: float = 2 * math.pi, omega_max: float = 0.3, alpha: flo
     w = np.minimum.reduce([np.full(n, omega_max), alpha * t, np.maximum(alpha * (total - t), 0.0)])
     heading = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
     return Trajectory("turn_in_place", dt, np.zeros((n, 2)), heading, np.zeros((n, 2)), w)
+
+
+def figure_eight(size: float = 1.6, v_max: float = 2.0, acc: float = 3.0, a_lat: float = 2.5, laps: int = 2,
+                 dt: float = 0.01) -> Trajectory:
+    """A lemniscate (∞) ``size`` m across: curvature that changes sign, never a full stop."""
+    u = np.linspace(0.0, 2 * math.pi, 721)
+    a = size / 2
+    pts = np.column_stack([a * np.sin(u), a * np.sin(u) * np.cos(u)])
+    return from_path(pts, name="figure_eight", v_max=v_max, acc=acc, a_lat=a_lat, closed=True, laps=laps, dt=dt)
 
 
 def ssl_set() -> dict[str, Trajectory]:

@@ -36,6 +36,7 @@ BASE_SETTINGS: dict[str, Any] = {
     "output_bounds": 0.5,
     "error_clip": 1.0,
     "min_samples": 50,
+    "guard": False,  # these tests check the paper's controller itself; tests/test_guard.py the guard
 }
 
 
@@ -365,7 +366,7 @@ def test_state_round_trip_and_reset() -> None:
         assert np.array_equal(clone.predict(v, a).v_cmd, comp.predict(v, a).v_cmd)
     assert clone.summary() == comp.summary()
     with pytest.raises(StateError):
-        Compensator.from_state({**comp.get_state(), "format_version": 2})
+        Compensator.from_state({**comp.get_state(), "format_version": 3})
     for err_ms in ([0.0, 0.0], [0.0, float("nan"), 0.0], "high"):
         with pytest.raises(StateError, match="err_ms"):
             Compensator.from_state({**comp.get_state(), "err_ms": err_ms})

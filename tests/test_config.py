@@ -40,7 +40,7 @@ min_samples = 5
 preset = "ssl_omni"
 learner = "rls"
 [classes.lin.params]
-lam = 0.999
+lam = 0.995
 [robots]
 default = "ssl"
 [robots.patterns]
@@ -52,7 +52,8 @@ default = "ssl"
     assert ssl.tau == 0.08 and ssl.settings.min_samples == 5 and ssl.settings.n_axes == 3
     assert ssl.params["init_D"] == 50.0  # the preset's params stay
     lin = fleet.classes["lin"]
-    assert lin.learner == "rls" and lin.params == {"lam": 0.999}  # LWPR params do not leak into RLS
+    # LWPR params do not leak into RLS: the preset's RLS parameters, with the class's over them
+    assert lin.learner == "rls" and lin.params == {"lam": 0.995, "delta": 1.0}
     assert lin.config_dict()["settings"]["input_bounds"] == [2.0, 2.0, 10.0, 3.0, 3.0, 50.0]
 
 

@@ -44,16 +44,17 @@ def test_all_quick_end_to_end(tmp_path):
     page = tmp_path / "docs" / "results.md"
     assert ffcomp(["experiment", "all", "--quick", "--out", str(tmp_path / "all"), "--page", str(page)]) == 0
     out = tmp_path / "all"
-    for name in ("tracking", "timing", "malfunction", "ramp"):
+    for name in ("tracking", "timing", "malfunction", "ramp", "drift"):
         data = json.loads((out / f"{name}.json").read_text())
         assert data["experiment"] == name and data["quick"] is True
         assert (out / f"{name}.md").read_text().startswith("## ")
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == sorted(["tracking_rmse.png", "tracking_paths.png", "tracking_pose.png", "timing.png",
-                           "malfunction_error.png", "malfunction_paths.png", "ramp_drift.png", "ramp_velocity.png"])
+                           "malfunction_error.png", "malfunction_paths.png", "ramp_drift.png", "ramp_velocity.png",
+                           "drift_rmse.png"])
     assert all(_is_png(out / p) for p in pngs)
     text = page.read_text()
-    for claim in ("## 1.", "## 2.", "## 3.", "## 4.", "## 5.", "## 6."):
+    for claim in ("## 1.", "## 2.", "## 3.", "## 4.", "## 5.", "## 6.", "## 7.", "## Do no harm", "## The presets"):
         assert claim in text
     assert "reproduce" in text
     # the page's images are copied next to it and linked relatively
@@ -63,6 +64,17 @@ def test_all_quick_end_to_end(tmp_path):
     assert ramp["flat_none"]["lateral_speed_rms"] == 0.0  # tracks cannot push sideways
     timing = json.loads((out / "timing.json").read_text())
     assert timing["table"]["circle"]  # per learner, per iteration
+    drift = json.loads((out / "drift.json").read_text())
+    lw = drift["drift"]["wear_circle"]["lwpr"]
+    assert len(lw["rmse_xy"]) == len(lw["rmse_w"]) == 4 and len(lw["rmse_xy_per_seed"]) == 1
+    assert "wear_circle.lwpr" in drift["drift"]["targets"] and isinstance(drift["drift"]["targets"]["met"], bool)
+    for name in ("tracking", "malfunction", "ramp", "drift"):
+        nh = json.loads((out / f"{name}.json").read_text())["no_harm"]
+        assert nh["checked"] > 0 and nh["worst_ratio"] > 0 and isinstance(nh["met"], bool)
+    # the guard's state and the clip counters reach the experiment JSON
+    assert set(lw["stats_last"][0]["guard"]) >= {"gain", "evidence"} and "error_clipped" in lw["stats_last"][0]["clips"]
+    # the experiments run the shipped preset (no deviation) for the plain learners
+    assert drift["controllers"]["lwpr"]["deviation"] is None and drift["controllers"]["lwpr"]["preset"] == "ssl_omni"
 
 
 def test_unknown_experiment_is_a_clear_error(capsys):

@@ -8,10 +8,10 @@ import sys
 import time
 from pathlib import Path
 
-from ffcomp.sim.experiments import malfunction, ramp, timing, tracking
+from ffcomp.sim.experiments import drift, malfunction, ramp, timing, tracking
 from ffcomp.sim.experiments.common import Options, write_json
 
-NAMES = ("tracking", "timing", "malfunction", "ramp", "all")
+NAMES = ("tracking", "timing", "malfunction", "ramp", "drift", "all")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -65,6 +65,9 @@ def run_named(name: str, opts: Options, page: Path | None = None) -> tuple[list[
     if name == "ramp":
         res = ramp.run(opts)
         return ramp.write(res, out), ramp.markdown(res)
+    if name == "drift":
+        res = drift.run(opts)
+        return drift.write(res, out), drift.markdown(res)
     return run_all(opts, page)
 
 
@@ -98,7 +101,11 @@ def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
     rp = ramp.run(opts)
     runtimes["ramp"] = time.monotonic() - t
     files += ramp.write(rp, out)
-    text = results_page.render(tr, tm, mf, rp, runtimes, opts, extra_seeds=extra)
+    t = time.monotonic()
+    dr = drift.run(opts)
+    runtimes["drift"] = time.monotonic() - t
+    files += drift.write(dr, out)
+    text = results_page.render(tr, tm, mf, rp, runtimes, opts, extra_seeds=extra, dr=dr)
     (out / "results.md").write_text(text)
     files.append(out / "results.md")
     files.append(write_json(out / "all.json", {"runtimes_s": runtimes, "quick": opts.quick, "seed": opts.seed,
@@ -110,7 +117,7 @@ def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
         for png in sorted(out.glob("*.png")):
             shutil.copyfile(png, img_dir / png.name)
             files.append(img_dir / png.name)
-        page.write_text(results_page.render(tr, tm, mf, rp, runtimes, opts, image_dir=page.stem, extra_seeds=extra))
+        page.write_text(results_page.render(tr, tm, mf, rp, runtimes, opts, image_dir=page.stem, extra_seeds=extra, dr=dr))
         files.append(page)
     return files, text
 

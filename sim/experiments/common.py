@@ -11,7 +11,7 @@ import numpy as np
 
 from ffcomp.sim.loop import IterationLog, run_iteration
 from ffcomp.sim.progress import Progress
-from ffcomp.sim.setups import Backend, Run
+from ffcomp.sim.setups import Backend, Run, seed_sequence
 
 EXPERIMENT_IDS = {"tracking": 1, "timing": 2, "malfunction": 3, "ramp": 4, "demo": 5}
 
@@ -25,7 +25,10 @@ class Options:
 
 
 def seed_for(seed: int, experiment: str, *keys: int) -> np.random.SeedSequence:
-    """Independent, reproducible streams per (seed, experiment, case)."""
+    """Independent, reproducible streams per (seed, experiment, case); an experiment that is not
+    registered here (a new scenario) gets its stream from its name."""
+    if experiment not in EXPERIMENT_IDS:
+        return seed_sequence(seed, experiment, *keys)
     return np.random.SeedSequence([seed, EXPERIMENT_IDS[experiment], *keys])
 
 
@@ -54,6 +57,40 @@ def drive(run: Run, learning: Sequence[bool], metrics: Callable[[IterationLog], 
     finally:
         run.comp.close()
     return rows, kept
+
+
+NO_HARM_RATIO = 1.05
+
+
+def no_harm(cases: dict[str, dict[str, list[list[dict]]]], baseline: str = "none", key: str = "vel_rmse",
+            exempt: Callable[[str, str, int], bool] | None = None) -> dict:
+    """Is every learner, on every case, seed, iteration and axis, within NO_HARM_RATIO of the
+    uncompensated robot's error in the same iteration (same seed)?
+
+    ``cases``: case → controller → per seed the iteration rows (each with ``key``: RMSE per axis).
+    Only the learners are judged (not the baselines). ``exempt(case, controller, iteration)`` may
+    excuse an iteration (e.g. the first after an abrupt failure); exempt ones are listed."""
+    worst, where, exempted, n = 0.0, None, [], 0
+    for case, by in cases.items():
+        if baseline not in by:
+            continue
+        for ctrl, seeds in by.items():
+            if ctrl in ("none", "pd"):
+                continue
+            for s, rows in enumerate(seeds):
+                for i, row in enumerate(rows):
+                    base = by[baseline][s][i][key]
+                    for axis, (v, b) in enumerate(zip(row[key], base)):
+                        ratio = v / b if b > 0 else (1.0 if v == 0 else float("inf"))
+                        if exempt is not None and exempt(case, ctrl, i + 1):
+                            if ratio > NO_HARM_RATIO:
+                                exempted.append(f"{case}.{ctrl}.seed{s}.it{i + 1}.axis{axis}: {ratio:.3f}")
+                            continue
+                        n += 1
+                        if ratio > worst:
+                            worst, where = ratio, f"{case}.{ctrl}.seed{s}.it{i + 1}.axis{axis}"
+    return {"met": n > 0 and worst <= NO_HARM_RATIO, "worst_ratio": worst, "where": where, "bound": NO_HARM_RATIO,
+            "checked": n, "exempted_over_bound": exempted}
 
 
 def write_json(path: Path, data: Any) -> Path:

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ffcomp.sim.experiments.common import Options, drive, md_table, pyplot, seed_for, subsample, write_json
+from ffcomp.sim.experiments.common import Options, drive, md_table, no_harm, pyplot, seed_for, subsample, write_json
 from ffcomp.sim.metrics import omni_metrics
 from ffcomp.sim.omni import RIGHT_REAR_WHEEL, OmniDisturbance
 from ffcomp.sim.progress import Progress
-from ffcomp.sim.setups import LEARNER_PARAMS, ssl_run
+from ffcomp.sim.setups import describe_controllers, ssl_run
 from ffcomp.sim.trajectories import back_and_forth
 
 HEALTHY = OmniDisturbance()
@@ -55,9 +55,12 @@ def run(opts: Options) -> dict:
     progress.close()
     return {"experiment": "malfunction", "quick": opts.quick, "seed": opts.seed, "backend": opts.backend.name,
             "plan": p, "trajectory": tr.describe(), "failed_wheel": RIGHT_REAR_WHEEL, "blocked_weight": FAILED.blocked_weight,
-            "learner_params": {c: LEARNER_PARAMS["ssl"][c] for c in p["controllers"] if c in LEARNER_PARAMS["ssl"]},
+            "controllers": describe_controllers("ssl", p["controllers"]),
             "results": results, "paths": {c: {str(k): v for k, v in d.items()} for c, d in paths.items()},
-            "summary": summarise(results, p)}
+            "summary": summarise(results, p),
+            # the only exception: the first iteration after the abrupt failure (the run starts failed)
+            "no_harm": no_harm({"malfunction": {c: [rows] for c, rows in results.items()}},
+                               exempt=lambda case, ctrl, it: it == 1)}
 
 
 def _err(row: dict) -> float:

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ffcomp.sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
+from ffcomp.sim.experiments.common import Options, drive, md_table, no_harm, pyplot, reduction, seed_for, subsample, write_json
 from ffcomp.sim.loop import IterationLog
 from ffcomp.sim.metrics import true_interval_velocity, tracked_metrics
 from ffcomp.sim.progress import Progress
-from ffcomp.sim.setups import LEARNER_PARAMS, tracked_run
+from ffcomp.sim.setups import describe_controllers, tracked_run
 from ffcomp.sim.tracked import FLAT, Ramp, TrackedParams
 from ffcomp.sim.trajectories import turn_in_place
 
@@ -134,8 +134,9 @@ def run(opts: Options) -> dict:
     head = models["isotropic"]
     return {"experiment": "ramp", "quick": opts.quick, "seed": opts.seed, "backend": opts.backend.name,
             "plan": {**p, "cases": [label(c, i) for c, i in p["cases"]]}, "trajectory": turn_in_place().describe(),
-            "learner_params": {c: LEARNER_PARAMS["tracked"][c] for c, _ in p["cases"] if c in LEARNER_PARAMS["tracked"]},
+            "controllers": describe_controllers("tracked", sorted({c for c, _ in p["cases"]})),
             **head, "flat_none": flat_rows[0],
+            "no_harm": no_harm({"ramp": {c: [rows] for c, rows in head["results"].items()}}),
             "anisotropic": models.get("anisotropic")}
 
 

@@ -54,7 +54,7 @@ def _pd_summary(tr: dict, last: int) -> str:
 
 
 def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options, image_dir: str = ".",
-           extra_seeds: list[dict] | None = None) -> str:
+           extra_seeds: list[dict] | None = None, dr: dict | None = None) -> str:
     p = tr["plan"]
     last = p["learn"]
     total = sum(runtimes.values())
@@ -252,7 +252,48 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
                "receptive-field count (column 'model size', summed over the 3 outputs) is set by init_D = 50 on "
                "the normalised inputs and grows with every trajectory; SOGP is capped at 100 basis vectors; RLS "
                "has a fixed 7×7 covariance and 7×3 weights.\n")
+    if dr is not None:
+        out.append(_drift_text(dr, image_dir))
+    out.append(_no_harm_text({"tracking": tr, "malfunction": mf, "ramp": rp, **({"drift": dr} if dr else {})}))
+    out.append(_presets_text(tr, rp))
     return "\n".join(out)
+
+
+def _drift_text(dr: dict, image_dir: str) -> str:
+    from ffcomp.sim.experiments import drift
+
+    body = drift.markdown(dr).split("\n", 2)[2]
+    return ("## 7. Drift (not in the paper): a robot that changes while it drives\n\n"
+            "The learners as shipped, on a robot that wears, sags or changes floor during the run. "
+            "Keeping pace needs the presets' fast linear residual (an RLS with ≈ 2 s memory stacked on the "
+            "learner; `service/compensator.py`); the learners' own forgetting remembers ≈ 100 s.\n\n"
+            + body + f"\n![drift]({image_dir}/drift_rmse.png)\n")
+
+
+def _no_harm_text(experiments: dict) -> str:
+    rows = []
+    for name, res in experiments.items():
+        nh = res.get("no_harm")
+        if nh:
+            rows.append([name, "met" if nh["met"] else "NOT met", f"{nh['worst_ratio']:.3f}", nh["where"],
+                         nh["checked"], "; ".join(nh["exempted_over_bound"]) or "–"])
+    return ("## Do no harm\n\nEvery learner, seed, iteration and axis against the uncompensated robot in the same "
+            "iteration (bound 1.05; axes 0–2 = vx, vy, ω; tracked: v, ω). The malfunction run's first iteration "
+            "(right after the failure) is exempt.\n\n"
+            + md_table(["experiment", "verdict", "worst ratio", "where", "checks", "exempt and over the bound"], rows) + "\n")
+
+
+def _presets_text(tr: dict, rp: dict) -> str:
+    """The shipped presets as the experiments ran them, and what the variants change."""
+    lines = ["## The presets these results validate\n",
+             "Every learner above runs as a fleet file's `preset = ...` gives it, unless listed as a variant.\n"]
+    for robot, res in (("ssl_omni", tr), ("tracked", rp)):
+        for ctrl, c in (res.get("controllers") or {}).items():
+            dev = c.get("deviation")
+            tag = f"variant: {dev['why']} (changes {dev['params']})" if dev else "as shipped"
+            lines.append(f"- `{robot}` / `{ctrl}` ({tag}): learner `{c['learner']}`, params `{c['params']}`, "
+                         f"τ {c['tau']} s, tolerance {c['tolerance']} s, settings `{c['settings']}`")
+    return "\n".join(lines) + "\n"
 
 
 def _ramp_model_text(rp: dict) -> str:

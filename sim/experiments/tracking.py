@@ -10,12 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 
 
-from ffcomp.sim.experiments.common import Options, drive, md_table, pyplot, reduction, seed_for, subsample, write_json
+from ffcomp.sim.experiments.common import Options, drive, md_table, no_harm, pyplot, reduction, seed_for, subsample, write_json
 from ffcomp.sim.metrics import omni_metrics
 from ffcomp.sim.omni import TRACKING_DISTURBANCE
 from ffcomp.sim.progress import Progress
 from ffcomp.sim.baselines import PDGains
-from ffcomp.sim.setups import LEARNER_PARAMS, ssl_run
+from ffcomp.sim.setups import describe_controllers, ssl_run
 from ffcomp.sim.trajectories import ssl_set
 
 CONTROLLERS = ("none", "pd", "rls", "lwpr", "sogp")
@@ -81,10 +81,11 @@ def run(opts: Options, controllers: list[str] | None = None, frozen: int | None 
         "path_iteration": path_it,
         "trajectories": {n: trajs[n].describe() for n in p["trajectories"]},
         "disturbance": TRACKING_DISTURBANCE.__dict__,
-        "learner_params": {c: LEARNER_PARAMS["ssl"][c] for c in p["controllers"] if c in LEARNER_PARAMS["ssl"]},
+        "controllers": describe_controllers("ssl", p["controllers"]),
         "results": results,
         "paths": paths,
         "targets": targets(results, p),
+        "no_harm": no_harm({n: {c: [rows] for c, rows in by.items()} for n, by in results.items()}),
     }
 
 

@@ -1,0 +1,116 @@
+"""The do-no-harm guard: per axis, how much of the learner's Δv to apply, from evidence.
+
+For every learned sample the compensator knows, per axis (normalised by the output bounds):
+
+* ``p``  — what the model predicts for the sample's state now, before learning it (prequential:
+  the model is scored on data it has not seen);
+* ``e0`` — the error the robot would have had without compensation. In a unit-gain loop a Δv
+  added to the command moves the measured velocity by Δv, so e0 = ε − Δv_applied.
+
+Applying g·p would then have left the error e0 + g·p. Over an exponentially weighted window the
+mean square of that is S_ee + 2g·S_ep + g²·S_pp, least at g* = −S_ep / S_pp, and below the
+uncompensated S_ee for every g in (0, 2g*). The guard applies
+
+    g = clip(min(g*, 2·(g* − z·se(g*))), 0, 1)
+
+g* − z·se is a lower confidence bound on g*, so g stays below twice it: no harm with confidence,
+and the full estimate g* once the evidence is strong (taking the bound itself would give away
+part of a good model for ever on a noisy axis). While evidence is thin (few samples, or a model
+whose predictions do not line up with the errors) g stays near 0 and compensation is ramped in
+as the evidence grows; on an axis where the model stops helping g falls back towards 0, and it
+rises again when the model helps. Samples are correlated in time (a 100 Hz stream of a smooth motion), so the
+standard error counts ``correlation`` consecutive samples as one, and the gain stays 0 until the
+window holds more than two such independent samples.
+
+Pure numpy, no I/O; the state round-trips through ``get_state``/``from_state``.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ffcomp.service.errors import ConfigError, StateError
+
+
+class HarmGuard:
+    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, correlation: float = 10.0) -> None:
+        if not window >= 1.0 or not np.isfinite(window):
+            raise ConfigError(f"guard_window must be a number of samples >= 1, got {window!r}")
+        if not z >= 0.0 or not np.isfinite(z):
+            raise ConfigError(f"guard_z must be >= 0, got {z!r}")
+        if not correlation >= 1.0 or not np.isfinite(correlation):
+            raise ConfigError(f"guard correlation must be >= 1 sample, got {correlation!r}")
+        self.n_axes = n_axes
+        self.beta = 1.0 - 1.0 / float(window)
+        self.z = float(z)
+        self.correlation = float(correlation)
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n_axes
+        self.s_ee = np.zeros(n)
+        self.s_ep = np.zeros(n)
+        self.s_pp = np.zeros(n)
+        self.weight = np.zeros(n)
+        """Σ βᵏ over the samples seen, per axis (the window's effective size)"""
+        self.gain = np.zeros(n)
+        self.gain_list: list[float] = [0.0] * n
+        """the same gains as Python floats, for the predict hot path"""
+
+    def observe(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray) -> None:
+        """One sample: counterfactual error e0, prediction p (both normalised), and on which axes
+        the sample counts (an axis whose Δv would have been forced to zero tells nothing)."""
+        b = np.where(active, self.beta, 1.0)
+        on = active.astype(np.float64)
+        self.s_ee = b * self.s_ee + on * e0 * e0
+        self.s_ep = b * self.s_ep + on * e0 * p
+        self.s_pp = b * self.s_pp + on * p * p
+        self.weight = b * self.weight + on
+        self._refresh()
+
+    def _refresh(self) -> None:
+        s_pp = np.maximum(self.s_pp, 1e-300)
+        g_star = -self.s_ep / s_pp
+        # residual variance of e0 + g*·p per sample, and the standard error of g* with every
+        # `correlation` samples counted as one; below two independent samples' worth, no evidence
+        resid = np.maximum(self.s_ee - self.s_ep * self.s_ep / s_pp, 0.0)
+        dof = self.weight - 2.0 * self.correlation
+        se = np.sqrt(resid / np.maximum(dof, 1.0) * self.correlation / s_pp)
+        g = np.clip(np.minimum(g_star, 2.0 * (g_star - self.z * se)), 0.0, 1.0)
+        g[(self.s_pp <= 0.0) | (dof <= 0.0)] = 0.0
+        self.gain = g
+        self.gain_list = g.tolist()
+
+    # ------------------------------------------------------------------ reporting and state
+    def summary(self) -> dict[str, Any]:
+        """Per axis: applied gain, the would-be RMS errors (normalised) without and with the
+        model's full Δv, and the window's effective size."""
+        w = np.maximum(self.weight, 1e-300)
+        rms_off = np.sqrt(self.s_ee / w)
+        rms_full = np.sqrt(np.maximum(self.s_ee + 2 * self.s_ep + self.s_pp, 0.0) / w)
+        return {"gain": self.gain_list, "rms_uncompensated": rms_off.tolist(),
+                "rms_full_model": rms_full.tolist(), "evidence": self.weight.tolist()}
+
+    def get_state(self) -> dict[str, Any]:
+        return {"s_ee": self.s_ee.tolist(), "s_ep": self.s_ep.tolist(), "s_pp": self.s_pp.tolist(),
+                "weight": self.weight.tolist()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        try:
+            arrays = {k: np.asarray(state[k], dtype=np.float64) for k in ("s_ee", "s_ep", "s_pp", "weight")}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StateError(f"cannot restore guard state: {exc!r:.120}") from None
+        for k, a in arrays.items():
+            if a.shape != (self.n_axes,) or not np.isfinite(a).all():
+                raise StateError(f"guard state {k} must be {self.n_axes} finite numbers, got {state[k]!r:.80}")
+        self.s_ee, self.s_ep, self.s_pp, self.weight = (arrays[k] for k in ("s_ee", "s_ep", "s_pp", "weight"))
+        self._refresh()
+
+    def copy(self) -> "HarmGuard":
+        out = HarmGuard.__new__(HarmGuard)
+        out.__dict__.update(self.__dict__)
+        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain"):
+            setattr(out, k, getattr(self, k).copy())
+        out.gain_list = list(self.gain_list)
+        return out

@@ -1,0 +1,102 @@
+"""The do-no-harm guard: compensation is ramped in by evidence, withdrawn where it hurts, and its
+state round-trips."""
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.guard import HarmGuard
+from ffcomp.service.learners import make
+
+
+def _feed(guard: HarmGuard, e0: np.ndarray, p: np.ndarray) -> None:
+    for a, b in zip(e0, p):
+        guard.observe(a, b, np.ones(len(a), dtype=bool))
+
+
+def test_gain_opens_for_a_helpful_model_and_stays_shut_for_a_harmful_or_useless_one() -> None:
+    rng = np.random.default_rng(0)
+    e0 = rng.normal(0.0, 0.3, (2000, 3))
+    helpful = -e0 + rng.normal(0.0, 0.05, e0.shape)       # predicts the error away
+    harmful = np.column_stack([-e0[:, 0], e0[:, 1], rng.normal(0, 0.3, 2000)])  # right, wrong sign, noise
+    g = HarmGuard(3)
+    assert g.gain.tolist() == [0.0, 0.0, 0.0]  # no evidence, no compensation
+    _feed(g, e0[:3], helpful[:3])
+    early = g.gain.copy()
+    _feed(g, e0[3:], helpful[3:])
+    assert (early < 0.5).all() and (g.gain > 0.95).all()  # ramped in as the evidence grew
+    h = HarmGuard(3)
+    _feed(h, e0, harmful)
+    assert h.gain[0] > 0.9 and h.gain[1] == 0.0 and h.gain[2] < 0.1
+
+
+def test_gain_falls_when_the_model_stops_helping_and_returns_when_it_helps_again() -> None:
+    rng = np.random.default_rng(1)
+    e0 = rng.normal(0.0, 0.3, (1500, 1))
+    g = HarmGuard(1, window=200)
+    _feed(g, e0[:500], -e0[:500])
+    assert g.gain[0] > 0.95
+    _feed(g, e0[500:1000], e0[500:1000])  # the robot changed: the model now doubles the error
+    assert g.gain[0] == 0.0
+    _feed(g, e0[1000:], -e0[1000:])
+    assert g.gain[0] > 0.8
+
+
+def _comp(**over) -> Compensator:
+    s = CompensatorSettings(n_axes=2, use_acc=False, input_bounds=1.0, output_bounds=1.0, min_samples=0,
+                            guard_window=200, **over)
+    return Compensator(make("rls", 2, 2), s)
+
+
+def test_compensation_never_doubles_the_error_of_a_robot_that_changed_sign() -> None:
+    """Trained on a robot that lags (gain 0.7), then the robot overshoots (gain 1.3) with learning
+    frozen... is what `freeze` would allow; with learning on, the guard withdraws the stale Δv
+    while the model re-learns, so the error never exceeds the uncompensated robot's by much."""
+    comp = _comp(residual_lam=0.0)
+    rng = np.random.default_rng(2)
+    def run(gain: float, n: int) -> tuple[float, float]:
+        e_comp, e_none = [], []
+        for _ in range(n):
+            v = rng.uniform(0.2, 1.0, 2)
+            pred = comp.predict(v)
+            meas = gain * pred.v_cmd + rng.normal(0, 0.01, 2)
+            comp.learn(pred.state, pred.delta_v, meas)
+            e_comp.append(np.abs(meas - v).mean())
+            e_none.append(np.abs(gain * v - v).mean())
+        return float(np.mean(e_comp)), float(np.mean(e_none))
+    run(0.7, 1500)
+    assert (comp.guard.gain > 0.9).all()
+    e_comp, e_none = run(1.3, 300)
+    assert e_comp <= 1.05 * e_none, (e_comp, e_none)
+
+
+def test_guard_and_residual_state_round_trip_and_version_1_states_load() -> None:
+    comp = _comp(residual_lam=0.99)
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        v = rng.uniform(0.2, 1.0, 2)
+        pred = comp.predict(v)
+        comp.learn(pred.state, pred.delta_v, 0.8 * pred.v_cmd + np.array([0.05, 5.0]))
+    clone = Compensator.from_state(msgpack.unpackb(msgpack.packb(comp.get_state())))
+    assert clone.summary() == comp.summary() and clone.get_state() == comp.get_state()
+    v = np.array([0.5, 0.4])
+    assert np.array_equal(clone.predict(v).v_cmd, comp.predict(v).v_cmd)
+    assert comp.clip_counts()["error_clipped"][1] == 300 and comp.clip_counts()["label_clipped"][1] > 0
+    old = {k: v for k, v in comp.get_state().items() if k not in ("residual", "guard", "clips")}
+    old["format_version"] = 1
+    restored = Compensator.from_state(old)
+    assert restored.guard is not None and restored.guard.gain.tolist() == [0.0, 0.0]  # fresh: no evidence yet
+
+
+def test_frozen_keeps_the_guard_as_it_is() -> None:
+    comp = _comp()
+    for k in range(200):
+        v = np.array([0.3 + 0.001 * k, 0.5])
+        pred = comp.predict(v)
+        comp.learn(pred.state, pred.delta_v, 0.8 * pred.v_cmd)
+    comp.freeze()
+    before = comp.guard.get_state()
+    pred = comp.predict(np.array([0.4, 0.4]))
+    comp.learn(pred.state, pred.delta_v, 2.0 * pred.v_cmd)
+    assert comp.guard.get_state() == before
