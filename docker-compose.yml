@@ -6,8 +6,9 @@ services:
   zenohd:
     image: eclipse/zenoh:1.10.2
     init: true
-    command: ["--no-multicast-scouting", "--listen", "tcp/[::]:7447"]
-    ports: ["7447:7447/tcp"]
+    # the REST plugin only runs when given a port: curl http://localhost:8000/ffcomp/fleet
+    command: ["--no-multicast-scouting", "--listen", "tcp/[::]:7447", "--rest-http-port", "8000"]
+    ports: ["7447:7447/tcp", "8000:8000/tcp"]
     restart: unless-stopped
 
   ffcomp:

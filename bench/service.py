@@ -150,6 +150,20 @@ class Service:
                 raise RuntimeError(f"{self.name} not ready within {timeout} s:\n{self.log_tail()}")
             time.sleep(0.02)
 
+    def wait_listening(self, timeout: float) -> None:
+        """Until the process accepts TCP connections on its port (a Zenoh client session cannot open
+        before its router listens)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_tail()}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{self.name} not listening within {timeout} s:\n{self.log_tail()}")
+            time.sleep(0.02)
+
     def stop(self, timeout: float = 10.0) -> None:
         if self.proc.poll() is None:
             os.kill(self.proc.pid, signal.SIGTERM)
@@ -314,6 +328,65 @@ def single_robot(echo_client: Any, server_client: Any, n: int, warmup: int, hz: 
                      "lost": tally.lost, "errors": tally.errors}
     out["server"]["compensating_fraction"] = round(server.compensating / max(1, len(server.rtts)), 4)
     return out
+
+
+# --------------------------------------------------------------------------- through a router
+ROUTER_RATIO_LIMIT = 2.0  # predict p50 through one router hop at most 2x direct
+
+
+def start_router(connect: str) -> Service:
+    """`ffcomp router` on a free port, connected to ``connect`` (the server's endpoint)."""
+    port = free_port()
+    argv = [sys.executable, "-m", "ffcomp", "router", "--listen", f"tcp/127.0.0.1:{port}", "--connect", connect]
+    return Service(argv, port, PREFIX_SERVER, "router")
+
+
+def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict[str, Any]:
+    """The same server reached directly (peer) and through one router hop (a Zenoh client of the
+    router), interleaved round by round so both see the same machine."""
+    import zenoh
+
+    from ffcomp.clients import CompensationClient
+
+    router = start_router(server.endpoint)
+    router.wait_listening(60.0)
+    direct = open_client(server)
+    conf = zenoh.Config()
+    for key, value in (("mode", '"client"'), ("connect/endpoints", json.dumps([router.endpoint])),
+                       ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
+        conf.insert_json5(key, value)
+    routed = None
+    try:
+        routed = CompensationClient(conf, server.prefix, timeout=WINDOW, backoff_after=0)
+        server.wait_ready(routed, 60.0)
+        bots = {"direct": direct.robot("hop-direct"), "via_router": routed.robot("hop-routed")}
+        tallies = {k: Tally([]) for k in bots}
+        order = np.random.default_rng(2).integers(0, 2, size=n + warmup)
+        period, next_tick, t_sim = 1.0 / hz, time.perf_counter(), 0.0
+        for i in range(n + warmup):
+            now = time.perf_counter()
+            if now < next_tick:
+                time.sleep(next_tick - now)
+            next_tick = max(next_tick + period, time.perf_counter() - period)
+            t_sim += 0.01
+            v = [0.5 * math.sin(t_sim), 0.3, 0.2]
+            names = ("direct", "via_router") if order[i] else ("via_router", "direct")
+            for name in names:
+                r = bots[name].predict(v, t=t_sim)
+                if i >= warmup:
+                    tallies[name].add(r)
+        out: dict[str, Any] = {name: {**percentiles_us(t.rtts), "n": len(t.rtts), "timeouts": t.timeouts,
+                                      "lost": t.lost} for name, t in tallies.items()}
+        ratio = out["via_router"]["rtt_us_p50"] / out["direct"]["rtt_us_p50"]
+        out["ratio_p50"] = round(ratio, 3)
+        out["target_max_ratio_p50"] = ROUTER_RATIO_LIMIT
+        out["met"] = ratio <= ROUTER_RATIO_LIMIT
+        return out
+    finally:
+        if routed is not None:
+            routed.close()
+        direct.close()
+        router.stop()
 
 
 # --------------------------------------------------------------------------- QoS probe
@@ -658,6 +731,14 @@ def print_report(res: dict[str, Any]) -> None:
         r = res[name]
         print(f"{name:<14}{_fmt(r['rtt_us_p50']):>9}{_fmt(r['rtt_us_p90']):>9}{_fmt(r['rtt_us_p99']):>9}"
               f"{r['n']:>7}{r['timeouts']:>10}")
+    vr = res.get("via_router")
+    if vr:
+        for name in ("direct", "via_router"):
+            r = vr[name]
+            print(f"{name:<14}{_fmt(r['rtt_us_p50']):>9}{_fmt(r['rtt_us_p90']):>9}{_fmt(r['rtt_us_p99']):>9}"
+                  f"{r['n']:>7}{r['timeouts']:>10}")
+        print(f"one router hop: p50 {vr['ratio_p50']:.2f}x direct (target <= {vr['target_max_ratio_p50']:g}x: "
+              f"{'met' if vr['met'] else 'MISSED'})")
     t = res["targets"]
     q = res.get("qos")
     if q:
@@ -749,6 +830,8 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
             res.update(single)
             ratio = single["server"]["rtt_us_p50"] / single["echo"]["rtt_us_p50"]
             res["ratio_server_to_echo_p50"] = round(ratio, 3)
+            say(f"through a router: {n} predicts direct and via one router hop, interleaved")
+            res["via_router"] = via_router(srv, n, warm)
             say("QoS probe: express on/off against the echo")
             res["qos"] = qos_probe(echo, 60 if quick else 800)
             say("echo under the SSL load, per robot and batched (the floor of the fleet numbers; echo does not learn)")
@@ -803,6 +886,7 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
         "ssl_no_timeouts_p99_2ms": res["ssl"]["timeouts"] == 0 and res["ssl"]["rtt_us_p99"] <= SSL_P99_LIMIT_US,
         "ssl_per_robot_no_timeouts_p99_2ms": (res["ssl_per_robot"]["timeouts"] == 0
                                                and res["ssl_per_robot"]["rtt_us_p99"] <= SSL_P99_LIMIT_US),
+        "via_router_p50_2x": res["via_router"]["met"],
         "goal_16x500": bool(res["max_fleet_at_p99_5ms"]) and
         res["max_fleet_at_p99_5ms"]["predicts_per_s"] >= 16 * 500,
     }

@@ -12,6 +12,7 @@ import sys
 # subcommand -> ("module:function", one-line help). The function takes argv (list[str]) -> int.
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("ffcomp.service.cli:serve_main", "run the compensation server"),
+    "router": ("ffcomp.service.router:main", "run a Zenoh router (development and tests; deploy zenohd)"),
     "replay": ("ffcomp.service.replay:main", "rebuild models offline from MCAP logs"),
     "log": ("ffcomp.service.logtools:main", "inspect (info) or convert (export) MCAP logs"),
     "demo": ("ffcomp.sim.demo:main", "server + simulated SSL fleet end to end"),

@@ -65,7 +65,8 @@ def serve_main(argv: list[str]) -> int:
         print(json.dumps(fleet.to_dict(), indent=2))
         return 0
     try:
-        zconf = zenoh_config(args, default_listen=[DEFAULT_SERVER_ENDPOINT])
+        # a Zenoh client of a router (--mode client) reaches everything through it: no listener of its own
+        zconf = zenoh_config(args, default_listen=[] if args.mode == "client" else [DEFAULT_SERVER_ENDPOINT])
     except ValueError as exc:
         print(f"ffcomp serve: {exc}", file=sys.stderr)
         return 2

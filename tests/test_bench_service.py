@@ -35,6 +35,11 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
         assert r["n"] == 300 and 0 <= r["timeouts"] <= r["n"] and r["errors"] == 0
     assert res["server"]["compensating_fraction"] > 0  # the single-robot run reached the learned model
     assert _finite(res["ratio_server_to_echo_p50"]) and res["ratio_server_to_echo_p50"] > 0
+    vr = res["via_router"]  # the same server direct and through one router hop, same run
+    for side in ("direct", "via_router"):
+        assert vr[side]["n"] == 300 and vr[side]["rtt_us_p50"] > 0
+    assert vr["ratio_p50"] == round(vr["via_router"]["rtt_us_p50"] / vr["direct"]["rtt_us_p50"], 3)
+    assert "one router hop" in proc.stdout and isinstance(res["targets"]["via_router_p50_2x"], bool)
 
     fleet = res["fleet"]
     assert fleet[0]["case"] == "ssl" and (fleet[0]["robots"], fleet[0]["hz"]) == (11, 100)
@@ -58,7 +63,7 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
             assert (best["robots"], best["hz"]) in {(e["robots"], e["hz"]) for e in held}
             assert best["predicts_per_s"] == best["robots"] * best["hz"]
     assert set(res["targets"]) == {"single_p50_ratio", "single_p99_1ms", "ssl_no_timeouts_p99_2ms",
-                                   "ssl_per_robot_no_timeouts_p99_2ms", "goal_16x500"}
+                                   "ssl_per_robot_no_timeouts_p99_2ms", "goal_16x500", "via_router_p50_2x"}
 
     qos = res["qos"]
     for name in ("express", "no_express"):

@@ -1,0 +1,92 @@
+"""Through a router, the usual deployment: `ffcomp router` (the wheel in router mode) on a free
+loopback port, `ffcomp serve --mode client` and the client library as Zenoh clients of it."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from conftest import free_port
+from ffcomp.clients import CompensationClient
+
+FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"  # class "ssl": LWPR, min_samples 20
+
+
+def _client_mode(router_port: int) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{router_port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def _stop(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+    return proc.returncode
+
+
+def _wait_listening(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """A Zenoh client session cannot open before its router listens."""
+    deadline = time.monotonic() + timeout
+    while True:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        assert proc.poll() is None and time.monotonic() < deadline, "the router did not come up"
+        time.sleep(0.02)
+
+
+def test_server_and_client_learn_through_a_router(tmp_path) -> None:
+    port = free_port()
+    log = open(tmp_path / "procs.log", "wb")
+    router = subprocess.Popen([sys.executable, "-m", "ffcomp", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    server = None
+    try:
+        _wait_listening(port, router)
+        server = subprocess.Popen(
+            [sys.executable, "-m", "ffcomp", "serve", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+             "--fleet", str(FLEET), "--data", tempfile.mkdtemp(dir=tmp_path), "--server-id", "routed"],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        with CompensationClient(_client_mode(port), timeout=1.0) as client:
+            assert client.wait_for_server(30.0), (tmp_path / "procs.log").read_text()[-2000:]
+            # the client is routed, not a peer of the server: its only link is the router
+            assert client.session.info.routers_zid() and not client.session.info.peers_zid()
+            bot = client.robot("via-router")
+            d = [0.1, -0.05, 0.3]
+            pending: dict[int, tuple[float, list[float]]] = {}
+            last = None
+            for k in range(400):
+                t = k * 0.01
+                v = [0.8 * math.sin(t), 0.5 * math.cos(t), 1.0 + 0.5 * math.sin(2 * t)]
+                r = bot.predict(v, t=t)
+                assert not r.fallback, r.reason
+                pending[k] = (t, [c + e for c, e in zip(r.v_cmd.tolist(), d)])
+                if k >= 10:  # the measurement stamped τ = 0.1 s after its command
+                    t_cmd, v_meas = pending.pop(k - 10)
+                    bot.observe(v_meas, t=t_cmd + 0.1)
+                last = r
+            info = bot.info()
+            assert info["samples"] > 300 and info["counters"]["paired"] > 300
+            assert last.compensating and abs(last.delta_v[2] + d[2]) < 0.1  # it learned the offset
+            fleet = client.fleet()
+            assert any(entry["robot"] == "via-router" for listing in fleet for entry in listing["robots"])
+    finally:
+        if server is not None:
+            assert _stop(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
+        assert _stop(router) == 0
+        log.close()
