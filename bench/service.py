@@ -282,12 +282,22 @@ class SimRobot:
 
 
 # --------------------------------------------------------------------------- single robot
+def paced(n: int, hz: float):
+    """0 … n−1, one every 1/hz s (a late round is not made up by a burst)."""
+    period, next_tick = 1.0 / hz, time.perf_counter()
+    for i in range(n):
+        now = time.perf_counter()
+        if now < next_tick:
+            time.sleep(next_tick - now)
+        next_tick = max(next_tick + period, time.perf_counter() - period)
+        yield i
+
+
 def single_robot(echo_client: Any, server_client: Any, n: int, warmup: int, hz: float = 1000.0) -> dict[str, Any]:
     """Interleaved echo/server predict rounds at ``hz``; the server robot learns throughout."""
     echo_bot = echo_client.robot("solo")
     sim = SimRobot(server_client, "solo", 0, 100.0)  # simulated 100 Hz stamps: pairing works at any speed
     echo, server = Tally([]), Tally([])
-    period = 1.0 / hz
     t_sim = 0.0
     order = np.random.default_rng(1).integers(0, 2, size=n + warmup)
     # train past min_samples at full speed first (stamps are simulated), so predict runs the model
@@ -302,12 +312,7 @@ def single_robot(echo_client: Any, server_client: Any, n: int, warmup: int, hz: 
         if r.compensating:
             break
         time.sleep(0.02)
-    next_tick = time.perf_counter()
-    for i in range(n + warmup):
-        now = time.perf_counter()
-        if now < next_tick:
-            time.sleep(next_tick - now)
-        next_tick = max(next_tick + period, time.perf_counter() - period)
+    for i in paced(n + warmup, hz):
         t_sim += 0.01
         v = sim.v_des(t_sim)
         # shuffled order within a round, so neither side always goes first
@@ -362,12 +367,8 @@ def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict
         bots = {"direct": direct.robot("hop-direct"), "via_router": routed.robot("hop-routed")}
         tallies = {k: Tally([]) for k in bots}
         order = np.random.default_rng(2).integers(0, 2, size=n + warmup)
-        period, next_tick, t_sim = 1.0 / hz, time.perf_counter(), 0.0
-        for i in range(n + warmup):
-            now = time.perf_counter()
-            if now < next_tick:
-                time.sleep(next_tick - now)
-            next_tick = max(next_tick + period, time.perf_counter() - period)
+        t_sim = 0.0
+        for i in paced(n + warmup, hz):
             t_sim += 0.01
             v = [0.5 * math.sin(t_sim), 0.3, 0.2]
             names = ("direct", "via_router") if order[i] else ("via_router", "direct")
