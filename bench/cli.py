@@ -7,6 +7,7 @@ import sys
 BENCHES = {
     "learners": "ffcomp.bench.learners:main",
     "service": "ffcomp.bench.service:main",
+    "soak": "ffcomp.bench.soak:main",
 }
 
 
