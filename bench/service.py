@@ -118,6 +118,33 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class Contention:
+    """``--contended``: a busy-loop process on the first CPU, and every echo, server and router the
+    bench starts pinned to that CPU beside it; the bench's own clients on the other CPUs. Echo
+    and server then meet the same competition for their CPU, as on a busy AI host."""
+
+    def __init__(self) -> None:
+        cpus = sorted(os.sched_getaffinity(0))
+        self.service_cpus = {cpus[0]}
+        self.client_cpus = set(cpus[1:]) or {cpus[0]}
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+                                     preexec_fn=lambda: os.sched_setaffinity(0, self.service_cpus))
+        os.sched_setaffinity(0, self.client_cpus)
+
+    def describe(self) -> dict[str, Any]:
+        return {"busy_loop_pid": self.proc.pid, "service_cpus": sorted(self.service_cpus),
+                "client_cpus": sorted(self.client_cpus)}
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+
+
+CONTENTION: Contention | None = None
+"""set by run(contended=True) for the services started in that run"""
+
+
 class Service:
     """A server or echo subprocess on tcp/127.0.0.1:<port>; stopped by PID (SIGTERM, then SIGKILL)."""
 
@@ -127,9 +154,12 @@ class Service:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         fd, log_name = tempfile.mkstemp(prefix=f"ffcomp-bench-{name}-", suffix=".log")
         self.log_path = Path(log_name)
+        cpus = CONTENTION.service_cpus if CONTENTION is not None else None
         with os.fdopen(fd, "wb") as log_file:
+            # pinned before exec, so every thread the process starts later inherits the CPU set
             self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                         env=env, cwd=str(REPO))
+                                         env=env, cwd=str(REPO),
+                                         preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None)
 
     @property
     def pid(self) -> int:
@@ -582,6 +612,19 @@ def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration:
     return entry
 
 
+def ssl_vs_echo(server: dict[str, Any], echo: dict[str, Any]) -> dict[str, float]:
+    """The server against the bare echo under the same load: what the service itself costs."""
+    def rate(e: dict[str, Any]) -> float:
+        return e["timeouts"] / max(1, e["predicts"])
+
+    return {"p99_ratio": round(server["rtt_us_p99"] / echo["rtt_us_p99"], 3),
+            "p99_above_echo_us": round(server["rtt_us_p99"] - echo["rtt_us_p99"], 1),
+            "timeout_rate_server": round(rate(server), 4), "timeout_rate_echo": round(rate(echo), 4),
+            # None: the echo timed out never and the server did (a ratio without a denominator)
+            "timeout_ratio": round(rate(server) / rate(echo), 3) if rate(echo) > 0 else (0.0 if rate(server) == 0 else None),
+            "cpu_ratio": round(server["server_cpu_us_per_msg"] / echo["server_cpu_us_per_msg"], 3)}
+
+
 def held(entry: dict[str, Any], p99_limit_us: float) -> bool:
     """The load was held: (nearly) the requested rate and p99 within the limit (timeouts included)."""
     return entry["achieved_hz"] >= 0.95 * entry["hz"] and entry["rtt_us_p99"] <= p99_limit_us
@@ -726,7 +769,14 @@ def print_report(res: dict[str, Any]) -> None:
     m = res["machine"]
     print(f"\nmachine: {m.get('cpu_model', '?')} x{m.get('cpus')}, load {m.get('loadavg')}, "
           f"PSI {(m.get('pressure_cpu') or ['?'])[0]} (shared machine: timings are noisy)")
-    print(f"deadline {DEADLINE * 1e3:g} ms (later = timeout), wait window {WINDOW * 1e3:g} ms\n")
+    print(f"deadline {DEADLINE * 1e3:g} ms (later = timeout), wait window {WINDOW * 1e3:g} ms")
+    c = res["settings"].get("contended")
+    print(f"contended: a busy loop on CPU {c['service_cpus']} beside the echo and the server, clients on "
+          f"{c['client_cpus']}\n" if c else "")
+    for mode, cmp in (res.get("ssl_vs_echo") or {}).items():
+        print(f"SSL 11 x 100 Hz {mode}: server/echo p99 {cmp['p99_ratio']:.2f}x ({cmp['p99_above_echo_us']:+.0f} us), "
+              f"timeout rate {cmp['timeout_rate_server']:.3f} vs {cmp['timeout_rate_echo']:.3f}, "
+              f"CPU per robot message {cmp['cpu_ratio']:.2f}x")
     print(f"{'single robot':<14}{'p50 us':>9}{'p90 us':>9}{'p99 us':>9}{'n':>7}{'timeouts':>10}")
     for name in ("echo", "server"):
         r = res[name]
@@ -798,7 +848,22 @@ def print_report(res: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------- main
-def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
+def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, contended: bool = False) -> dict[str, Any]:
+    global CONTENTION
+    if contended:
+        CONTENTION = Contention()
+    try:
+        res = _run(quick, server_args, progress)
+        if CONTENTION is not None:
+            res["settings"]["contended"] = CONTENTION.describe()
+        return res
+    finally:
+        if CONTENTION is not None:
+            CONTENTION.stop()
+            CONTENTION = None
+
+
+def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, Any]:
     t_start = time.monotonic()
 
     def say(msg: str) -> None:
@@ -810,7 +875,7 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
                                         "learner": "lwpr", "min_samples": MIN_SAMPLES,
                                         "server": "ffcomp serve, recording on (its default) to a fresh "
                                                   "temporary data directory",
-                                        "server_args": list(server_args)}}
+                                        "server_args": list(server_args), "contended": None}}
     with tempfile.TemporaryDirectory(prefix="ffcomp-bench-") as tmp:
         fleet_file = write_fleet_file(Path(tmp))
         echo = start_echo()
@@ -881,6 +946,8 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True) -> 
             for service in (echo, srv, *ab_servers.values()):
                 service.stop()
     res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
+    res["ssl_vs_echo"] = {mode: ssl_vs_echo(res[server_case], res[echo_case]) for mode, server_case, echo_case in
+                          (("batch", "ssl", "echo_ssl_batch"), ("per_robot", "ssl_per_robot", "echo_ssl"))}
     res["targets"] = {
         "single_p50_ratio": res["ratio_server_to_echo_p50"] <= SINGLE_RATIO_LIMIT,
         "single_p99_1ms": res["server"]["rtt_us_p99"] <= SINGLE_P99_LIMIT_US,
@@ -900,8 +967,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
     p.add_argument("--server-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for `ffcomp serve` (repeatable; e.g. --server-arg=--record ...)")
+    p.add_argument("--contended", action="store_true",
+                   help="a busy-loop process pinned to the CPU of the echo and the server (see Contention)")
     args = p.parse_args(argv)
-    res = run(args.quick, args.server_arg)
+    res = run(args.quick, args.server_arg, contended=args.contended)
     print_report(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")

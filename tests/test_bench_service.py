@@ -40,6 +40,10 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
         assert vr[side]["n"] == 300 and vr[side]["rtt_us_p50"] > 0
     assert vr["ratio_p50"] == round(vr["via_router"]["rtt_us_p50"] / vr["direct"]["rtt_us_p50"], 3)
     assert "one router hop" in proc.stdout and isinstance(res["targets"]["via_router_p50_2x"], bool)
+    for mode in ("batch", "per_robot"):  # the server against the echo under the same load
+        cmp = res["ssl_vs_echo"][mode]
+        assert _finite(cmp["p99_ratio"]) and _finite(cmp["cpu_ratio"]) and cmp["cpu_ratio"] > 0
+    assert res["settings"]["contended"] is None
 
     fleet = res["fleet"]
     assert fleet[0]["case"] == "ssl" and (fleet[0]["robots"], fleet[0]["hz"]) == (11, 100)
