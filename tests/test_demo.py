@@ -23,6 +23,11 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert set(robots) == {"ssl-1", "ssl-2"} and all(r["learner"] == "lwpr" and r["frozen"] for r in robots.values())
     for png in ("demo_rmse.png", "demo_paths.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    # the recorder is part of the server: its log is left behind, named, and holds the run
     logs = list((out / "server").rglob("*.mcap"))
-    if logs:  # the recorder is part of the server: its log is left behind and named
-        assert str(logs[0]) in text
+    assert len(logs) >= 1 and str(logs[0]) in text
+    from mcap.reader import make_reader
+
+    with open(logs[0], "rb") as f:
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    assert {"/robot/ssl-1/sample", "/robot/ssl-2/sample"} <= topics, topics
