@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ffcomp.clients.client import CompensationClient
+from ffcomp.schemas.zconf import add_zenoh_args, zenoh_config
 from ffcomp.sim.experiments.common import pyplot, seed_for, subsample, write_json
 from ffcomp.sim.loop import IterationRunner, OmniDriver, RobotSide
 from ffcomp.sim.metrics import omni_metrics
@@ -57,7 +58,33 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="2 robots, 3 iterations (for tests)")
+    add_zenoh_args(ap)  # with --connect: drive the server(s) reachable there instead of starting one
     return ap
+
+
+def _drive_remote(args: argparse.Namespace, n_robots: int, iterations: int) -> int:
+    """The fleet against a server that runs already (e.g. behind a router: --mode client --connect ...)."""
+    try:
+        conf = zenoh_config(args)
+    except ValueError as exc:
+        print(f"ffcomp demo: {exc}", file=sys.stderr)
+        return 2
+    t_start = time.monotonic()
+    with CompensationClient(conf, timeout=2.0) as client:
+        if not client.wait_for_server(timeout=60.0):
+            print("ffcomp demo: no server answered within 60 s", file=sys.stderr)
+            return 1
+        print(f"ffcomp demo: driving the server(s) at {', '.join(args.connect) or args.zenoh_config}", flush=True)
+        results = _drive(client, list(FLEET)[:n_robots], iterations, args.seed)
+        fleet = client.fleet()
+    elapsed = time.monotonic() - t_start
+    files = _write(results, fleet, args.out, elapsed)
+    _report(results, iterations)
+    print(f"\n{len(results)} robots, {iterations} iterations in {elapsed:.0f} s (remote server).")
+    print("results and plots:")
+    for f in files:
+        print(f"  {f}")
+    return 0
 
 
 def main(argv: list[str]) -> int:
@@ -69,6 +96,8 @@ def main(argv: list[str]) -> int:
     if not 1 <= n_robots <= len(FLEET) or iterations < 2:
         print(f"ffcomp demo: need 1..{len(FLEET)} robots and at least 2 iterations", file=sys.stderr)
         return 2
+    if args.connect or args.zenoh_config:
+        return _drive_remote(args, n_robots, iterations)
     port = args.port
     if port is None:
         port = DEFAULT_PORT if _port_free(DEFAULT_PORT) else free_port()
