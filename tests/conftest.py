@@ -87,6 +87,28 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+def wait_listening(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Until ``proc`` accepts TCP on 127.0.0.1:port (a Zenoh client cannot open before its router
+    listens); fails if the process exits or the time runs out."""
+    deadline = time.monotonic() + timeout
+    while not _port_open(port):
+        assert proc.poll() is None, f"process {proc.pid} exited with {proc.returncode}"
+        assert time.monotonic() < deadline, f"nothing listening on port {port} after {timeout} s"
+        time.sleep(0.02)
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> int:
+    """SIGTERM by PID, SIGKILL after ``timeout``; the return code."""
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+    return proc.returncode
+
+
 class ServerProcess:
     """A running `ffcomp serve` subprocess."""
 

@@ -4,19 +4,15 @@ clients of it. (No image can be pulled or built on these machines; this is what 
 from __future__ import annotations
 
 import json
-import os
 import re
-import signal
-import socket
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
 import yaml
 
-from conftest import REPO, free_port
+from conftest import REPO, free_port, stop_process, wait_listening
 from ffcomp.cli import COMMANDS
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
@@ -71,27 +67,6 @@ def test_the_image_installs_what_the_package_declares() -> None:
     assert subprocess.run([sys.executable, "-c", warm], capture_output=True, timeout=300).returncode == 0
 
 
-def _wait_listening(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        assert proc.poll() is None and time.monotonic() < deadline, "the router did not come up"
-        time.sleep(0.02)
-
-
-def _stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-    return proc.returncode
-
-
 def test_the_compose_topology_runs_with_the_python_router(tmp_path: Path) -> None:
     """zenohd → `ffcomp router`; the services' own commands with the router's address swapped in."""
     port = free_port()
@@ -108,7 +83,7 @@ def test_the_compose_topology_runs_with_the_python_router(tmp_path: Path) -> Non
                               stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     server = None
     try:
-        _wait_listening(port, router)
+        wait_listening(port, router)
         server = subprocess.Popen([sys.executable, "-m", "ffcomp", *local(services["ffcomp"]["command"])],
                                   stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         demo = subprocess.run([sys.executable, "-m", "ffcomp", *local(services["fleet-demo"]["command"]),
@@ -121,6 +96,6 @@ def test_the_compose_topology_runs_with_the_python_router(tmp_path: Path) -> Non
         assert list((tmp_path / "data").rglob("*.mcap"))  # the server recorded to its data folder
     finally:
         if server is not None:
-            assert _stop(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
-        _stop(router)
+            assert stop_process(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
+        stop_process(router)
         log.close()

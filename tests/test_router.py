@@ -3,18 +3,14 @@ loopback port, `ffcomp serve --mode client` and the client library as Zenoh clie
 from __future__ import annotations
 
 import math
-import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import zenoh
 
-from conftest import free_port
+from conftest import free_port, stop_process, wait_listening
 from ffcomp.clients import CompensationClient
 
 FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"  # class "ssl": LWPR, min_samples 20
@@ -28,28 +24,6 @@ def _client_mode(router_port: int) -> zenoh.Config:
     return conf
 
 
-def _stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-    return proc.returncode
-
-
-def _wait_listening(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    """A Zenoh client session cannot open before its router listens."""
-    deadline = time.monotonic() + timeout
-    while True:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        assert proc.poll() is None and time.monotonic() < deadline, "the router did not come up"
-        time.sleep(0.02)
-
-
 def test_server_and_client_learn_through_a_router(tmp_path) -> None:
     port = free_port()
     log = open(tmp_path / "procs.log", "wb")
@@ -57,7 +31,7 @@ def test_server_and_client_learn_through_a_router(tmp_path) -> None:
                               stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     server = None
     try:
-        _wait_listening(port, router)
+        wait_listening(port, router)
         server = subprocess.Popen(
             [sys.executable, "-m", "ffcomp", "serve", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
              "--fleet", str(FLEET), "--data", tempfile.mkdtemp(dir=tmp_path), "--server-id", "routed"],
@@ -87,6 +61,6 @@ def test_server_and_client_learn_through_a_router(tmp_path) -> None:
             assert any(entry["robot"] == "via-router" for listing in fleet for entry in listing["robots"])
     finally:
         if server is not None:
-            assert _stop(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
-        assert _stop(router) == 0
+            assert stop_process(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
+        assert stop_process(router) == 0
         log.close()
