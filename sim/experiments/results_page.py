@@ -255,7 +255,7 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
     if dr is not None:
         out.append(_drift_text(dr, image_dir))
     out.append(_no_harm_text({"tracking": tr, "malfunction": mf, "ramp": rp, **({"drift": dr} if dr else {})}))
-    out.append(_presets_text(tr, rp))
+    out.append(_presets_text(tr, mf, rp))
     return "\n".join(out)
 
 
@@ -283,12 +283,16 @@ def _no_harm_text(experiments: dict) -> str:
             + md_table(["experiment", "verdict", "worst ratio", "where", "checks", "exempt and over the bound"], rows) + "\n")
 
 
-def _presets_text(tr: dict, rp: dict) -> str:
+def _presets_text(tr: dict, mf: dict, rp: dict) -> str:
     """The shipped presets as the experiments ran them, and what the variants change."""
     lines = ["## The presets these results validate\n",
              "Every learner above runs as a fleet file's `preset = ...` gives it, unless listed as a variant.\n"]
-    for robot, res in (("ssl_omni", tr), ("tracked", rp)):
+    seen: set[tuple[str, str]] = set()
+    for robot, res in (("ssl_omni", tr), ("ssl_omni", mf), ("tracked", rp)):
         for ctrl, c in (res.get("controllers") or {}).items():
+            if (robot, ctrl) in seen:
+                continue
+            seen.add((robot, ctrl))
             dev = c.get("deviation")
             tag = f"variant: {dev['why']} (changes {dev['params']})" if dev else "as shipped"
             lines.append(f"- `{robot}` / `{ctrl}` ({tag}): learner `{c['learner']}`, params `{c['params']}`, "
