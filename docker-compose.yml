@@ -10,9 +10,11 @@ services:
   zenohd:
     image: eclipse/zenoh:1.10.2
     init: true
-    # the REST plugin only runs when given a port
+    # the REST plugin only runs when given a port. It maps an HTTP GET to a Zenoh get, admin ops
+    # included (a GET on /ffcomp/robot/X/admin/reset resets X): published on the host's loopback
+    # only; put an ACL on the router (docs/security.md) before exposing it further
     command: ["--no-multicast-scouting", "--listen", "tcp/[::]:7447", "--rest-http-port", "8000"]
-    ports: ["7447:7447/tcp", "8000:8000/tcp"]
+    ports: ["7447:7447/tcp", "127.0.0.1:8000:8000/tcp"]
     restart: unless-stopped
 
   ffcomp:

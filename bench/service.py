@@ -31,6 +31,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -124,12 +125,18 @@ class Contention:
     and server then meet the same competition for their CPU, as on a busy AI host."""
 
     def __init__(self) -> None:
-        cpus = sorted(os.sched_getaffinity(0))
+        if shutil.which("taskset") is None:
+            raise RuntimeError("--contended needs taskset (util-linux) to pin processes")
+        self.original_cpus = os.sched_getaffinity(0)
+        cpus = sorted(self.original_cpus)
         self.service_cpus = {cpus[0]}
         self.client_cpus = set(cpus[1:]) or {cpus[0]}
-        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
-                                     preexec_fn=lambda: os.sched_setaffinity(0, self.service_cpus))
+        self.proc = subprocess.Popen(self.pinned([sys.executable, "-c", "while True: pass"]), stdin=subprocess.DEVNULL)
         os.sched_setaffinity(0, self.client_cpus)
+
+    def pinned(self, argv: list[str]) -> list[str]:
+        """argv run by taskset on the service CPU: every thread of the process stays there."""
+        return ["taskset", "-c", ",".join(map(str, sorted(self.service_cpus))), *argv]
 
     def describe(self) -> dict[str, Any]:
         return {"busy_loop_pid": self.proc.pid, "service_cpus": sorted(self.service_cpus),
@@ -139,6 +146,7 @@ class Contention:
         if self.proc.poll() is None:
             os.kill(self.proc.pid, signal.SIGKILL)
             self.proc.wait(10)
+        os.sched_setaffinity(0, self.original_cpus)
 
 
 CONTENTION: Contention | None = None
@@ -154,12 +162,11 @@ class Service:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         fd, log_name = tempfile.mkstemp(prefix=f"ffcomp-bench-{name}-", suffix=".log")
         self.log_path = Path(log_name)
-        cpus = CONTENTION.service_cpus if CONTENTION is not None else None
+        if CONTENTION is not None:
+            argv = CONTENTION.pinned(argv)
         with os.fdopen(fd, "wb") as log_file:
-            # pinned before exec, so every thread the process starts later inherits the CPU set
             self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                         env=env, cwd=str(REPO),
-                                         preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None)
+                                         env=env, cwd=str(REPO))
 
     @property
     def pid(self) -> int:
@@ -384,14 +391,14 @@ def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict
     from ffcomp.clients import CompensationClient
 
     router = start_router(server.endpoint)
-    router.wait_listening(60.0)
-    direct = open_client(server)
-    conf = zenoh.Config()
-    for key, value in (("mode", '"client"'), ("connect/endpoints", json.dumps([router.endpoint])),
-                       ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
-        conf.insert_json5(key, value)
-    routed = None
+    direct = routed = None
     try:
+        router.wait_listening(60.0)
+        direct = open_client(server)
+        conf = zenoh.Config()
+        for key, value in (("mode", '"client"'), ("connect/endpoints", json.dumps([router.endpoint])),
+                           ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
+            conf.insert_json5(key, value)
         routed = CompensationClient(conf, server.prefix, timeout=WINDOW, backoff_after=0)
         server.wait_ready(routed, 60.0)
         bots = {"direct": direct.robot("hop-direct"), "via_router": routed.robot("hop-routed")}
@@ -414,9 +421,9 @@ def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict
         out["met"] = ratio <= ROUTER_RATIO_LIMIT
         return out
     finally:
-        if routed is not None:
-            routed.close()
-        direct.close()
+        for c in (routed, direct):
+            if c is not None:
+                c.close()
         router.stop()
 
 

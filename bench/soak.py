@@ -83,6 +83,8 @@ def _paced_windows(client: Any, robots: list[SimRobot], hz: float, seconds: floa
             on_window(index, tally)
             tally, index = Tally([]), index + 1
             next_window += window
+    if tally.rtts:  # the last, partial window
+        on_window(index, tally)
 
 
 def soak(fleet_file: Path, minutes: float, window: float, warmup_windows: int) -> dict[str, Any]:
@@ -146,7 +148,7 @@ def big_fleet(fleet_file: Path, n_robots: int, minutes: float, window: float) ->
         srv.stop()
     pct = percentiles_us(all_rtts)
     out = {"robots": n_robots, "hz": 10.0, "minutes": minutes, "fleet_polls_hz": 1.0, "windows": rows,
-           "predicts": len(all_rtts), "predicts_per_s": round(len(all_rtts) / elapsed, 1), **pct,
+           "predicts": len(all_rtts), "predicts_per_s": round(len(all_rtts) / max(elapsed, 1e-9), 1), **pct,
            "timeouts": sum(r["timeouts"] for r in rows)}
     out["targets"] = {"p99_5ms": pct["rtt_us_p99"] <= P99_LIMIT_US}
     return out

@@ -244,7 +244,8 @@ error_rms = vector(0, MAX_AXES)
 
 COUNTERS = obj({k: count for k in ("predicts", "observes", "paired", "unpaired", "dropped", "errors")})
 GUARD = nullable(obj({k: error_rms for k in ("gain", "rms_uncompensated", "rms_full_model", "evidence")}))
-CLIPS = obj({k: array_of(count, 0, MAX_AXES) for k in ("error_clipped", "label_clipped", "prediction_clipped")})
+CLIPS = obj({"error_clipped": array_of(count, 0, MAX_AXES), "label_clipped": array_of(count, 0, MAX_AXES),
+             "prediction_clipped": nullable(array_of(count, 0, MAX_AXES))})
 
 # The two messages of the hot path get hand-inlined checks (about 2x faster than the combinators);
 # the generic versions stay as their reference and the property test covers both.

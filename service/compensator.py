@@ -8,15 +8,16 @@ Label      Δv⁺ = Δv_applied(t) − k ⊙ clip(ε, ±error_clip),  clipped to
 The learner sees normalised data: x̃ = s ⊘ input_bounds and ỹ = Δv ⊘ output_bounds (as the
 original ROS code does for every learner), so learner hyper-parameters are dimensionless.
 
-Two optional parts around the learner (both on in the shipped presets):
+Two optional parts around the learner (both on in the ssl_omni preset):
 
 * a fast linear residual (``residual_lam`` > 0): an RLS with short memory learns what the learner
   still gets wrong, ỹ − learner(x̃), and its prediction is added to the learner's. The learner keeps
   its long memory of the non-linear part; the residual follows slow drift (wear, a sagging
   battery) and steps (a new floor) within a few seconds, and fades as the learner catches up.
 * the do-no-harm guard (``guard``, :mod:`ffcomp.service.guard`): per axis, Δv is scaled by a gain in
-  [0, 1] estimated from the evidence that compensating helps; it replaces the hard switch-on at
-  ``min_samples`` by a ramp and withdraws compensation on an axis where it stops helping.
+  [0, 1] estimated from the evidence that compensating helps; after ``min_samples`` it ramps
+  compensation in instead of switching it on at once, and withdraws it on an axis where it stops
+  helping.
 
 Pure: no I/O, no clock, no threads. Time alignment (which measurement answers which command)
 is the caller's job (:mod:`ffcomp.service.pairing`).
@@ -32,11 +33,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from ffcomp.service.errors import ConfigError, InputError, StateError
-from ffcomp.service.guard import HarmGuard
+from ffcomp.service.guard import GUARD_WINDOW_MIN, HarmGuard
 from ffcomp.service.learners import Learner, from_state, make
 from ffcomp.service.learners.base import check_positive_array
 
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
+_ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
 
 
 @dataclass(frozen=True)
@@ -110,8 +112,10 @@ class CompensatorSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a finite number, got {v!r}")
-        if self.guard_window < 1 or self.guard_z < 0:
-            raise ConfigError(f"guard_window must be >= 1 and guard_z >= 0, got {self.guard_window!r}, {self.guard_z!r}")
+        if self.guard_window < GUARD_WINDOW_MIN or self.guard_z < 0:
+            raise ConfigError(f"guard_window must be >= {GUARD_WINDOW_MIN:g} samples (the guard needs more than two "
+                              f"independent samples' worth of evidence) and guard_z >= 0, got "
+                              f"{self.guard_window!r}, {self.guard_z!r}")
         if not 0.0 <= self.residual_lam < 1.0:
             raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
@@ -149,11 +153,12 @@ class _Stats:
     err_count: int = 0
     n_nonfinite: int = 0
     error_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    """per axis: learned samples whose |ε| exceeded error_clip"""
+    """per axis: paired samples (learned or frozen) whose |ε| exceeded error_clip"""
     label_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     """per axis: labels cut to the output bound"""
     prediction_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    """per axis: samples whose model prediction (scored before learning) lay beyond the output bound"""
+    """per axis: samples whose model prediction (scored before learning, by the guard) lay beyond
+    the output bound; reported as None when the guard is off (nothing scores the predictions)"""
 
     @classmethod
     def fresh(cls, n_axes: int) -> "_Stats":
@@ -284,43 +289,43 @@ class Compensator:
         lab, err = self.label(dva, st[: s.n_axes], vm)
         x = st / self._in_bounds
         y = lab / self._out_bounds
-        # the model's prediction for this state before it learns the sample (prequential): the
-        # guard's evidence
-        p = self._model(x) if self.guard is not None and not self.frozen else None
-        if self.frozen:
-            self._stats.n_frozen_skipped += 1
-        else:
+        learning = not self.frozen
+        guarding = self.guard is not None and learning  # frozen: the guard's gains stay as they are
+        # the learner's prediction for this state before it learns the sample: the residual's
+        # target and (with the residual's) the guard's prequential evidence
+        slow = self.learner.predict(x) if guarding or (learning and self.residual is not None) else None
+        p = None
+        if guarding:
+            p = slow + self.residual.predict(x) if self.residual is not None else slow
+        if learning:
             # The learner may still refuse the sample (e.g. RLS: magnitudes beyond 1e100), so the
             # statistics are touched only after it accepted: a refused sample changes nothing.
-            self._update_model(x, y)
-            self._stats.n_learned += 1
-        self._track_error(err, lab)
-        # frozen means the whole compensation stays as it is: the guard's gains too
-        if p is not None and np.isfinite(p).all() and not self.frozen:
-            self._track_prediction(p)
-            moving = not (s.zero_if_v_des_zero and not any(st[: s.n_axes].tolist()))
-            self.guard.observe((err - dva) / self._out_bounds, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving))
-        return LearnResult(lab, err, not self.frozen)
-
-    def _update_model(self, x: np.ndarray, y: np.ndarray) -> None:
-        """The learner learns (x, y); the residual learns what the learner got wrong before."""
-        if self.residual is None:
             self.learner.update(x, y)
-            return
-        before = self.learner.predict(x)
-        self.learner.update(x, y)
-        self.residual.update(x, y - before)
+            if self.residual is not None:
+                self.residual.update(x, y - slow)
+            self._stats.n_learned += 1
+        else:
+            self._stats.n_frozen_skipped += 1
+        self._track_error(err, lab)
+        if p is not None and np.isfinite(p).all():
+            self._stats.prediction_clipped += np.abs(p) > 1.0
+            moving = not (s.zero_if_v_des_zero and not any(st[: s.n_axes].tolist()))
+            # the error without compensation in a unit-gain loop, from the clipped error the label
+            # uses: bounded by (error_clip + output bound) / output bound, so one wild measurement
+            # cannot overflow the guard's sums
+            e0 = (np.clip(err, -self._err_clip, self._err_clip) - dva) / self._out_bounds
+            self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving))
+        return LearnResult(lab, err, learning)
 
     def _track_error(self, err: np.ndarray, lab: np.ndarray) -> None:
         st = self._stats
         st.err_count += 1
         a = 1.0 / min(st.err_count, _ERR_WINDOW)
-        st.err_ms += a * (err * err - st.err_ms)
+        e = np.clip(err, -_ERR_STAT_MAX, _ERR_STAT_MAX)  # its square stays finite
+        st.err_ms += a * (e * e - st.err_ms)
         st.error_clipped += np.abs(err) > self._err_clip
         st.label_clipped += np.abs(lab) >= self._out_bounds
 
-    def _track_prediction(self, p: np.ndarray) -> None:
-        self._stats.prediction_clipped += np.abs(p) > 1.0
 
     # ------------------------------------------------------------------ admin
     @property
@@ -352,10 +357,10 @@ class Compensator:
             self.guard.reset()
         self._stats = _Stats.fresh(self.settings.n_axes)
 
-    def clip_counts(self) -> dict[str, list[int]]:
+    def clip_counts(self) -> dict[str, list[int] | None]:
         st = self._stats
         return {"error_clipped": st.error_clipped.tolist(), "label_clipped": st.label_clipped.tolist(),
-                "prediction_clipped": st.prediction_clipped.tolist()}
+                "prediction_clipped": st.prediction_clipped.tolist() if self.guard is not None else None}
 
     def summary(self) -> dict[str, Any]:
         st = self._stats
@@ -385,7 +390,7 @@ class Compensator:
             "learner": self.learner.get_state(),
             "residual": self.residual.get_state() if self.residual is not None else None,
             "guard": self.guard.get_state() if self.guard is not None else None,
-            "clips": self.clip_counts(),
+            "clips": {k: getattr(st, k).tolist() for k in ("error_clipped", "label_clipped", "prediction_clipped")},
         }
 
     @classmethod
@@ -394,9 +399,10 @@ class Compensator:
             version = state.get("format_version")
             if version not in (1, 2):
                 raise StateError(f"compensator state format_version {version!r} unsupported")
-            # version 1 (before the guard and the residual): its settings take today's defaults for
-            # the new fields, and the guard starts without evidence
-            comp = cls(from_state(state["learner"]), CompensatorSettings.from_dict(state["settings"]))
+            settings = dict(state["settings"])
+            if version == 1:  # before the guard and the residual: restored as it ran, without them
+                settings.update(guard=False, residual_lam=0.0)
+            comp = cls(from_state(state["learner"]), CompensatorSettings.from_dict(settings))
             comp.frozen = bool(state["frozen"])
             try:
                 err_ms = np.asarray(state["err_ms"], dtype=np.float64)
@@ -420,7 +426,12 @@ class Compensator:
                 if (state["residual"] is None) != (comp.residual is None):
                     raise StateError("compensator residual state does not match settings.residual_lam")
                 if comp.residual is not None:
-                    comp.residual = from_state(state["residual"])
+                    residual = from_state(state["residual"])
+                    want = (comp.residual.name, comp.learner.n_in, comp.settings.n_axes, comp.settings.residual_lam)
+                    got = (residual.name, residual.n_in, residual.n_out, getattr(residual, "lam", None))
+                    if got != want:
+                        raise StateError(f"compensator residual is {got}, settings need {want} (learner, n_in, n_out, lam)")
+                    comp.residual = residual
                 if (state["guard"] is None) != (comp.guard is None):
                     raise StateError("compensator guard state does not match settings.guard")
                 if comp.guard is not None:

@@ -18,7 +18,9 @@ and the full estimate g* once the evidence is strong (taking the bound itself wo
 part of a good model for ever on a noisy axis). While evidence is thin (few samples, or a model
 whose predictions do not line up with the errors) g stays near 0 and compensation is ramped in
 as the evidence grows; on an axis where the model stops helping g falls back towards 0, and it
-rises again when the model helps. Samples are correlated in time (a 100 Hz stream of a smooth motion), so the
+rises again when the model helps. (The exponential window's effective size is about twice its nominal one, so the
+standard error errs large and the bound is conservative: the effective z is about 1.4 × z.)
+Samples are correlated in time (a 100 Hz stream of a smooth motion), so the
 standard error counts ``correlation`` consecutive samples as one, and the gain stays 0 until the
 window holds more than two such independent samples.
 
@@ -33,8 +35,14 @@ import numpy as np
 from ffcomp.service.errors import ConfigError, StateError
 
 
+CORRELATION = 10.0
+"""consecutive samples counted as one independent sample in the standard error"""
+GUARD_WINDOW_MIN = 5.0 * CORRELATION
+"""a shorter window never holds enough independent samples for the gain to open"""
+
+
 class HarmGuard:
-    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, correlation: float = 10.0) -> None:
+    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, correlation: float = CORRELATION) -> None:
         if not window >= 1.0 or not np.isfinite(window):
             raise ConfigError(f"guard_window must be a number of samples >= 1, got {window!r}")
         if not z >= 0.0 or not np.isfinite(z):
@@ -78,7 +86,7 @@ class HarmGuard:
         dof = self.weight - 2.0 * self.correlation
         se = np.sqrt(resid / np.maximum(dof, 1.0) * self.correlation / s_pp)
         g = np.clip(np.minimum(g_star, 2.0 * (g_star - self.z * se)), 0.0, 1.0)
-        g[(self.s_pp <= 0.0) | (dof <= 0.0)] = 0.0
+        g[(self.s_pp <= 0.0) | (dof <= 0.0) | ~np.isfinite(g)] = 0.0
         self.gain = g
         self.gain_list = g.tolist()
 

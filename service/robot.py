@@ -12,8 +12,6 @@ Threads and ownership (the GIL makes single-attribute reads and writes atomic, n
 """
 from __future__ import annotations
 
-import copy
-import dataclasses
 import threading
 import time
 from dataclasses import dataclass

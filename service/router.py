@@ -4,7 +4,7 @@ Real deployments run ``zenohd`` (the `eclipse/zenoh` image; README, "Deployment"
 zenohd can be installed, the wheel's own runtime routes just the same once a session is opened in
 ``mode: "router"``; it has no plugins (no REST API, no storage). Servers and clients then run as
 Zenoh clients of it: ``ffcomp serve --mode client --connect tcp/HOST:7447`` and
-``CompensationClient(client_config(...))``.
+``CompensationClient(conf)`` with a ``zenoh.Config`` in mode ``"client"`` that connects to it.
 """
 from __future__ import annotations
 

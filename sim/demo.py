@@ -74,8 +74,12 @@ def _drive_remote(args: argparse.Namespace, n_robots: int, iterations: int) -> i
         if not client.wait_for_server(timeout=60.0):
             print("ffcomp demo: no server answered within 60 s", file=sys.stderr)
             return 1
-        print(f"ffcomp demo: driving the server(s) at {', '.join(args.connect) or args.zenoh_config}", flush=True)
-        results = _drive(client, list(FLEET)[:n_robots], iterations, args.seed)
+        # a server that runs already may hold real robots, and keeps its models across runs: this
+        # run's robots get ids of their own (demo-<time>-ssl-1, ...), new models that learn
+        prefix = f"demo-{int(time.time()) % 1_000_000:06d}-"
+        print(f"ffcomp demo: driving the server(s) at {', '.join(args.connect) or args.zenoh_config} "
+              f"as robots {prefix}ssl-1 ...", flush=True)
+        results = _drive(client, list(FLEET)[:n_robots], iterations, args.seed, id_prefix=prefix)
         fleet = client.fleet()
     elapsed = time.monotonic() - t_start
     files = _write(results, fleet, args.out, elapsed)
@@ -142,7 +146,9 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def _drive(client: CompensationClient, ids: list[str], iterations: int, seed: int) -> dict:
+def _drive(client: CompensationClient, ids: list[str], iterations: int, seed: int, id_prefix: str = "") -> dict:
+    """The fleet's robots ``ids`` (FLEET keys) through ``client``; on the server each robot is
+    ``id_prefix + id``."""
     link = SSLLink()
     runs = {}
     for i, rid in enumerate(ids):
@@ -152,7 +158,8 @@ def _drive(client: CompensationClient, ids: list[str], iterations: int, seed: in
         plant = OmniRobot(OmniParams(dt=traj.dt, disturbance=dist))
         robot = RobotSide(plant, traj.dt, round(link.cmd_delay / traj.dt), round(link.meas_delay / traj.dt), rng,
                           link.sigma_xy, link.sigma_theta)
-        runs[rid] = {"robot": robot, "driver": OmniDriver(traj, link.tau), "comp": ServerCompensation(client.robot(rid)),
+        runs[rid] = {"robot": robot, "driver": OmniDriver(traj, link.tau),
+                     "comp": ServerCompensation(client.robot(id_prefix + rid)),
                      "traj": traj, "rows": [], "paths": {}}
     n_ticks = max(r["traj"].n for r in runs.values()) + 60  # lockstep: everyone runs as long as the longest
     progress = Progress(iterations * n_ticks // 100, "demo")

@@ -29,11 +29,16 @@ def constant(dist: OmniDisturbance) -> Schedule:
     return lambda t: dist
 
 
-def _check_fields(changes: dict[str, Any]) -> None:
+def _check_fields(changes: dict[str, Any], numeric: bool = False) -> None:
     known = {f.name for f in fields(OmniDisturbance)}
     unknown = sorted(set(changes) - known)
     if unknown:
         raise ValueError(f"unknown disturbance field(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    if numeric:
+        base = OmniDisturbance()
+        odd = sorted(k for k in changes if not isinstance(getattr(base, k), (float, tuple)))
+        if odd:
+            raise ValueError(f"cannot interpolate {', '.join(odd)} (not a number or a tuple of numbers): use step()")
 
 
 def _lerp(a: Any, b: Any, u: float) -> Any:
@@ -45,8 +50,8 @@ def _lerp(a: Any, b: Any, u: float) -> Any:
 
 
 def linear(base: OmniDisturbance, t0: float, t1: float, **end: Any) -> Schedule:
-    """From ``base`` at t0 to ``base`` with the ``end`` fields at t1, linearly."""
-    _check_fields(end)
+    """From ``base`` at t0 to ``base`` with the ``end`` fields at t1, linearly (float and tuple fields)."""
+    _check_fields(end, numeric=True)
     if not t1 > t0:
         raise ValueError(f"linear schedule needs t1 > t0, got t0={t0}, t1={t1}")
     start = {k: getattr(base, k) for k in end}

@@ -49,18 +49,21 @@ class Trajectory:
         }
 
 
-def _speed_profile(ds: float, v_cap: np.ndarray, acc: float) -> np.ndarray:
-    """Largest speed per path sample with |dv/dt| ≤ acc, v ≤ v_cap, starting and ending at rest."""
+def _speed_profile(ds: float | np.ndarray, v_cap: np.ndarray, acc: float) -> np.ndarray:
+    """Largest speed per path sample with |dv/dt| ≤ acc, v ≤ v_cap, starting and ending at rest.
+    ``ds``: the step between samples, one number or one per step."""
     v = v_cap.copy()
     v[0] = v[-1] = 0.0
+    step = np.broadcast_to(np.asarray(ds, dtype=float), (len(v) - 1,))
     for i in range(1, len(v)):  # acceleration pass: v² ≤ v_prev² + 2·a·ds
-        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * acc * ds))
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * acc * step[i - 1]))
     for i in range(len(v) - 2, -1, -1):  # braking pass
-        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * acc * ds))
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * acc * step[i]))
     return v
 
 
-def _sample_path(name: str, pts: np.ndarray, v_cap: np.ndarray, acc: float, dt: float, ds: float) -> Trajectory:
+def _sample_path(name: str, pts: np.ndarray, v_cap: np.ndarray, acc: float, dt: float,
+                 ds: float | np.ndarray) -> Trajectory:
     v = _speed_profile(ds, v_cap, acc)
     # time at each path sample: dt_i = ds / mean speed of the step (first step from rest)
     v_mid = 0.5 * (v[1:] + v[:-1])
@@ -110,19 +113,20 @@ def from_path(
     heading = np.arctan2(seg[:, 1], seg[:, 0])
     turn = np.abs((np.diff(heading) + math.pi) % (2 * math.pi) - math.pi)
     corner = np.concatenate([[False], turn > math.radians(stop_angle_deg), [False]])
-    dense, is_vertex = _densify(verts, ds)
-    vertex_idx = np.flatnonzero(is_vertex)
-    stop = np.zeros(len(dense), dtype=bool)
-    stop[vertex_idx[corner]] = True
-    # curvature from three consecutive dense points (Menger): κ = 4·area / (|ab|·|bc|·|ca|)
+    # resample by arc length: a uniform grid of about ds, plus every corner exactly
+    s_vert = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+    grid = np.linspace(0.0, s_vert[-1], max(2, int(math.ceil(s_vert[-1] / ds)) + 1))
+    s_dense = np.union1d(grid, s_vert[corner])
+    dense = np.column_stack([np.interp(s_dense, s_vert, verts[:, 0]), np.interp(s_dense, s_vert, verts[:, 1])])
+    stop = np.isin(s_dense, s_vert[corner])
+    # curvature from three consecutive samples (Menger): κ = 4·area / (|ab|·|bc|·|ca|)
     a, b, c = dense[:-2], dense[1:-1], dense[2:]
     cross = np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
     denom = (np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - b, axis=1) * np.linalg.norm(c - a, axis=1))
     kappa = np.concatenate([[0.0], 2.0 * cross / np.maximum(denom, 1e-15), [0.0]])
     v_cap = np.minimum(v_max, np.sqrt(a_lat / np.maximum(kappa, 1e-9)))
     v_cap[stop] = 0.0
-    step = float(np.linalg.norm(np.diff(dense, axis=0), axis=1).mean())
-    return _sample_path(name, dense - dense[0], v_cap, acc, dt, step)
+    return _sample_path(name, dense - dense[0], v_cap, acc, dt, np.diff(s_dense))
 
 
 def _densify(vertices: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:

@@ -98,8 +98,8 @@ def test_only_the_admin_may_reset_or_freeze_and_a_refused_reset_changes_nothing(
         assert robot.server_available() and admin.server_available(), srv.log.read_text()[-2000:]
         bot = robot.robot("acl-bot")
         _train(bot)
-        before = _wait_samples(admin.robot("acl-bot"), 130)
-        assert before["samples"] >= 130
+        before = _wait_samples(admin.robot("acl-bot"), 140)  # every observation sent: nothing in flight
+        assert before["samples"] == 140
         # the controller's admin queries are dropped by the server's ACL: no route, no change
         for op in ("reset", "freeze", "unfreeze", "snapshot", "config"):
             with pytest.raises(ServerUnavailable):

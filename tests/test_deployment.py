@@ -10,6 +10,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
 import yaml
 
 from conftest import REPO, free_port, stop_process, wait_listening
@@ -29,7 +30,7 @@ def test_compose_services_ports_and_images() -> None:
     assert set(services) == {"zenohd", "ffcomp", "fleet-demo"}
     router = services["zenohd"]
     assert router["image"].startswith("eclipse/zenoh:")
-    assert set(router["ports"]) == {"7447:7447/tcp", "8000:8000/tcp"}
+    assert set(router["ports"]) == {"7447:7447/tcp", "127.0.0.1:8000:8000/tcp"}  # REST: loopback only
     cmd = router["command"]
     assert "--no-multicast-scouting" in cmd and cmd[cmd.index("--rest-http-port") + 1] == "8000"
     assert cmd[cmd.index("--listen") + 1].endswith(":7447")
@@ -42,17 +43,29 @@ def test_compose_services_ports_and_images() -> None:
     assert re.search(r"^EXPOSE 7447/tcp$", DOCKERFILE, re.M)
 
 
+PARSERS = {"serve": "ffcomp.service.cli:build_parser", "demo": "ffcomp.sim.demo:_parser"}
+
+
+def _parse(argv: list[str]) -> None:
+    """argv through its subcommand's own parser (argparse exits on an unknown flag or value)."""
+    import importlib
+
+    module, name = PARSERS[argv[0]].split(":")
+    getattr(importlib.import_module(module), name)().parse_args(argv[1:])
+
+
 def test_every_command_exists_and_parses() -> None:
     """Each service's command and the image's default CMD are `ffcomp` subcommands whose flags the
-    CLI accepts (checked with --help after the flags: argparse rejects an unknown one first)."""
+    subcommand's parser accepts; a made-up flag is refused (the check can fail)."""
     assert re.search(r'^ENTRYPOINT \["ffcomp"\]$', DOCKERFILE, re.M)
     assert PYPROJECT["project"]["scripts"]["ffcomp"] == "ffcomp.cli:main"
     commands = [_dockerfile_cmd()] + [s["command"] for n, s in COMPOSE["services"].items() if n != "zenohd"]
     for argv in commands:
-        assert argv[0] in COMMANDS, argv
-        p = subprocess.run([sys.executable, "-m", "ffcomp", *argv, "--help"], capture_output=True, text=True,
-                           timeout=60, cwd=str(REPO))
-        assert p.returncode == 0, (argv, p.stderr[-800:])
+        assert argv[0] in COMMANDS and argv[0] in PARSERS, argv
+        _parse(argv)
+    for argv in commands:
+        with pytest.raises(SystemExit):
+            _parse([*argv, "--no-such-flag"])
 
 
 def test_the_image_installs_what_the_package_declares() -> None:

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import msgpack
 import numpy as np
+import pytest
 
 from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.errors import ConfigError, StateError
 from ffcomp.service.guard import HarmGuard
 from ffcomp.service.learners import make
 
@@ -22,10 +24,17 @@ def test_gain_opens_for_a_helpful_model_and_stays_shut_for_a_harmful_or_useless_
     harmful = np.column_stack([-e0[:, 0], e0[:, 1], rng.normal(0, 0.3, 2000)])  # right, wrong sign, noise
     g = HarmGuard(3)
     assert g.gain.tolist() == [0.0, 0.0, 0.0]  # no evidence, no compensation
-    _feed(g, e0[:3], helpful[:3])
-    early = g.gain.copy()
-    _feed(g, e0[3:], helpful[3:])
-    assert (early < 0.5).all() and (g.gain > 0.95).all()  # ramped in as the evidence grew
+    # helpful but as noisy as the error itself: the best scale is 1/2 (least squares), reached
+    # only as the evidence grows
+    noisy = -e0 + rng.normal(0.0, 0.3, e0.shape)
+    gains = []
+    for lo, hi in ((0, 20), (20, 100), (100, 2000)):
+        _feed(g, e0[lo:hi], noisy[lo:hi])
+        gains.append(float(g.gain.mean()))
+    assert gains[0] == 0.0 and gains[1] < gains[2] and abs(gains[2] - 0.5) < 0.1, gains
+    g = HarmGuard(3)
+    _feed(g, e0, helpful)
+    assert (g.gain > 0.95).all()
     h = HarmGuard(3)
     _feed(h, e0, harmful)
     assert h.gain[0] > 0.9 and h.gain[1] == 0.0 and h.gain[2] < 0.1
@@ -83,10 +92,41 @@ def test_guard_and_residual_state_round_trip_and_version_1_states_load() -> None
     v = np.array([0.5, 0.4])
     assert np.array_equal(clone.predict(v).v_cmd, comp.predict(v).v_cmd)
     assert comp.clip_counts()["error_clipped"][1] == 300 and comp.clip_counts()["label_clipped"][1] > 0
+    # a version-1 state (before the guard and the residual) restores as it ran: without them
     old = {k: v for k, v in comp.get_state().items() if k not in ("residual", "guard", "clips")}
     old["format_version"] = 1
+    old["settings"] = {k: v for k, v in old["settings"].items() if k not in ("guard", "guard_window", "guard_z",
+                                                                          "residual_lam")}
+    old["frozen"] = True
     restored = Compensator.from_state(old)
-    assert restored.guard is not None and restored.guard.gain.tolist() == [0.0, 0.0]  # fresh: no evidence yet
+    assert restored.guard is None and restored.residual is None and restored.frozen
+    assert np.array_equal(restored.predict(v).delta_v,
+                          np.clip(restored.learner.predict(v / 1.0) * 1.0, -1.0, 1.0))  # the learner, whole
+    # a residual that does not fit the settings is refused
+    bad = comp.get_state()
+    bad["residual"] = make("rls", 2, 1, lam=0.99).get_state()
+    with pytest.raises(StateError, match="residual"):
+        Compensator.from_state(bad)
+
+
+def test_a_wild_measurement_cannot_poison_the_guard() -> None:
+    comp = _comp(residual_lam=0.99)
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        v = rng.uniform(0.2, 1.0, 2)
+        pred = comp.predict(v)
+        comp.learn(pred.state, pred.delta_v, 0.8 * pred.v_cmd)
+    pred = comp.predict(np.array([0.5, 0.5]))
+    comp.learn(pred.state, pred.delta_v, np.array([1e200, -1e300]))  # finite, absurd
+    assert np.isfinite(comp.guard.gain).all()
+    assert np.isfinite(comp.predict(np.array([0.5, 0.5])).delta_v).all()
+    state = msgpack.unpackb(msgpack.packb(comp.get_state()))
+    assert Compensator.from_state(state).get_state() == comp.get_state()  # still restorable
+
+
+def test_a_window_too_short_for_any_evidence_is_refused() -> None:
+    with pytest.raises(ConfigError, match="guard_window"):
+        CompensatorSettings(n_axes=2, use_acc=False, guard_window=20)
 
 
 def test_frozen_keeps_the_guard_as_it_is() -> None:

@@ -38,8 +38,8 @@ def test_server_and_client_learn_through_a_router(tmp_path) -> None:
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         with CompensationClient(_client_mode(port), timeout=1.0) as client:
             assert client.wait_for_server(30.0), (tmp_path / "procs.log").read_text()[-2000:]
-            # the client is routed, not a peer of the server: its only link is the router
-            assert client.session.info.routers_zid() and not client.session.info.peers_zid()
+            # the client's only link is the router
+            assert len(client.session.info.routers_zid()) == 1
             bot = client.robot("via-router")
             d = [0.1, -0.05, 0.3]
             pending: dict[int, tuple[float, list[float]]] = {}

@@ -268,3 +268,25 @@ def test_metrics_line_up_the_command_with_its_effect():
     assert m["vel_rmse_xy"] < 0.08 and m["pos_err_rms"] < 0.06
     v = true_interval_velocity(log)
     assert v.shape == (log.t.size, 3)
+
+
+def test_from_path_agrees_with_itself_on_uneven_points() -> None:
+    """Points of any spacing: positions and velocities agree and no limit is broken."""
+    import math as _m
+
+    from ffcomp.sim.trajectories import from_path
+
+    pts = [[0.0, 0.0], [0.0005, 0.0], [0.001, 0.0], [2.0, 0.0], [2.0, 1.0], [1.0, 1.7]]
+    tr = from_path(pts, v_max=1.0, acc=2.0, a_lat=1.5)
+    speed_from_pos = np.linalg.norm(np.diff(tr.pos, axis=0), axis=1) / tr.dt
+    speed = np.linalg.norm(tr.vel, axis=1)
+    assert speed.max() <= 1.0 + 1e-9 and speed_from_pos.max() <= 1.0 + 0.02
+    assert np.abs(speed_from_pos - 0.5 * (speed[1:] + speed[:-1])).max() < 0.05
+    assert np.abs(np.diff(speed)).max() / tr.dt <= 2.0 * 1.05  # the acceleration limit
+    # a full stop at the 90° corner (2, 0): the speed there is ~0
+    k = int(np.argmin(np.linalg.norm(tr.pos - np.array([2.0, 0.0]), axis=1)))
+    assert speed[k] < 0.05
+    with pytest.raises(ValueError):
+        from_path([[0.0, 0.0]])
+    with pytest.raises(ValueError):
+        from_path([[0.0, 0.0], [_m.nan, 1.0]])

@@ -58,9 +58,10 @@ def run(opts: Options) -> dict:
             "controllers": describe_controllers("ssl", p["controllers"]),
             "results": results, "paths": {c: {str(k): v for k, v in d.items()} for c, d in paths.items()},
             "summary": summarise(results, p),
-            # the only exception: the first iteration after the abrupt failure (the run starts failed)
+            # exempt: the first iteration after each abrupt change, the failure (the run starts
+            # failed) and the repair (a model of the failed robot meets a healthy one)
             "no_harm": no_harm({"malfunction": {c: [rows] for c, rows in results.items()}},
-                               exempt=lambda case, ctrl, it: it == 1)}
+                               exempt=lambda case, ctrl, it: it in (1, p["failed"] + 1))}
 
 
 def _err(row: dict) -> float:

@@ -278,8 +278,8 @@ def _no_harm_text(experiments: dict) -> str:
             rows.append([name, "met" if nh["met"] else "NOT met", f"{nh['worst_ratio']:.3f}", nh["where"],
                          nh["checked"], "; ".join(nh["exempted_over_bound"]) or "–"])
     return ("## Do no harm\n\nEvery learner, seed, iteration and axis against the uncompensated robot in the same "
-            "iteration (bound 1.05; axes 0–2 = vx, vy, ω; tracked: v, ω). The malfunction run's first iteration "
-            "(right after the failure) is exempt.\n\n"
+            "iteration (bound 1.05; axes 0–2 = vx, vy, ω; tracked: v, ω). In the malfunction run the first "
+            "iteration after each abrupt change (the failure, and the repair) is exempt.\n\n"
             + md_table(["experiment", "verdict", "worst ratio", "where", "checks", "exempt and over the bound"], rows) + "\n")
 
 
