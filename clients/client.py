@@ -26,6 +26,10 @@ Control-loop guarantees
 * Time stamps: ``t`` defaults to the client's clock (``time.monotonic`` unless another ``clock``
   is given) for predict *and* observe, so the server can pair a measurement with the command issued
   τ earlier by the sender's own stamps.
+* The applied Δv: the server labels each command with the Δv the robot really received. When a
+  predict falls back after its query went out (timeout, error, unreadable reply), the robot got
+  v_des unchanged, so the next observe of that robot (single or batch) lists the seq under
+  ``fallbacks`` (docs/wire.md, "The applied Δv"); nothing to do for the caller.
 * ``a_des`` not given: derived from successive v_des and their stamps, (v_des − v_prev)/(t − t_prev).
   The first call, a call whose stamp does not advance, and a call more than ``acc_max_gap`` seconds
   after the previous one send zeros (a stale difference is not an acceleration).
@@ -62,6 +66,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -200,13 +205,18 @@ def _read_reply(handler: Any, sent: float, timeout: float, client: "Compensation
     return reply.ok.payload.to_bytes(), rtt
 
 
-def _observe_payload(v_meas: Any, t: Any, seq: Any) -> bytes:
+def _observe_payload(v_meas: Any, t: Any, seq: Any, fallbacks: Any = None) -> bytes:
     """An Observe's bytes from caller input; ValueError/TypeError when it is not valid."""
     t = float(t)
     vm = _floats(v_meas, "v_meas")
     if not math.isfinite(t) or (seq is not None and (int(seq) != seq or seq < 0)):
         raise ValueError("t must be finite and seq an integer >= 0")
-    return codec.encode_observe(t, vm, None if seq is None else int(seq))
+    return codec.encode_observe(t, vm, None if seq is None else int(seq), fallbacks)
+
+
+# fallbacks whose query never left: the server has no command to relabel
+_NOT_SENT = frozenset((Fallback.BACKOFF, Fallback.BAD_INPUT, Fallback.CLOSED))
+MAX_FALLBACK_NOTICES = 64  # seqs one observe reports at most (schemas/observe.json); older ones are dropped
 
 
 class PendingPredict:
@@ -265,6 +275,8 @@ class RobotClient:
         self._backoff_until = 0.0  # time.perf_counter()
         self.stats = RobotStats()
         self._seq = 0
+        # seqs whose answer the robot did not get, reported with the next observe (docs/wire.md)
+        self._not_applied: deque[int] = deque(maxlen=MAX_FALLBACK_NOTICES)
         self._prev_v: list[float] | None = None
         self._prev_t = 0.0
         self._closed = False
@@ -384,6 +396,8 @@ class RobotClient:
         st = self.stats
         st.fallbacks += 1
         st.reasons[reason] = st.reasons.get(reason, 0) + 1
+        if reason not in _NOT_SENT:
+            self._not_applied.append(seq)
         if reason == Fallback.TIMEOUT:
             self._timeouts_in_row += 1
             if self._backoff_after and self._timeouts_in_row >= self._backoff_after:
@@ -408,7 +422,9 @@ class RobotClient:
             if self._closed:
                 st.observe_failures += 1
                 return False
-            self._publisher.put(_observe_payload(v_meas, self._clock() if t is None else t, seq))
+            notices = self._not_applied
+            self._publisher.put(_observe_payload(v_meas, self._clock() if t is None else t, seq, list(notices)))
+            notices.clear()
             return True
         except Exception:
             st.observe_failures += 1
@@ -613,7 +629,8 @@ class CompensationClient:
             bot.stats.observes += 1
             try:
                 stamp = t[rid] if isinstance(t, Mapping) else t
-                items.append((rid, _observe_payload(vm, stamp, None if seq is None else seq.get(rid))))
+                items.append((rid, _observe_payload(vm, stamp, None if seq is None else seq.get(rid),
+                                                    list(bot._not_applied))))
                 bots.append(bot)
             except Exception:
                 bot.stats.observe_failures += 1
@@ -623,6 +640,8 @@ class CompensationClient:
             if self._closed:
                 raise ClientConfigError("client is closed")
             self._batch_entities()[1].put(codec.encode_observe_batch(items))
+            for bot in bots:
+                bot._not_applied.clear()
             return len(items)
         except Exception:
             for bot in bots:

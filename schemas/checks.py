@@ -247,12 +247,14 @@ COUNTERS = obj({k: count for k in ("predicts", "observes", "paired", "unpaired",
 # The two messages of the hot path get hand-inlined checks (about 2x faster than the combinators);
 # the generic versions stay as their reference and the property test covers both.
 _PREDICT_REQUEST_FIELDS = frozenset(("v", "t", "seq", "v_des", "a_des", "extra"))
-_OBSERVE_FIELDS = frozenset(("v", "t", "v_meas", "seq"))
+_OBSERVE_FIELDS = frozenset(("v", "t", "v_meas", "seq", "fallbacks"))
+MAX_FALLBACKS = 64  # seqs one Observe may report as not applied (docs/wire.md)
 _generic_predict_request = message(
     {"t": finite, "seq": count, "v_des": axes},
     {"a_des": nullable(axes), "extra": nullable(extra_vec)},
 )
-_generic_observe = message({"t": finite, "v_meas": axes}, {"seq": nullable(count)})
+_generic_observe = message({"t": finite, "v_meas": axes},
+                           {"seq": nullable(count), "fallbacks": array_of(count, 0, MAX_FALLBACKS)})
 
 
 def _fast_vector(v: Any, lo: int) -> bool:
@@ -264,6 +266,16 @@ def _fast_vector(v: Any, lo: int) -> bool:
             if x - x != 0.0:
                 return False
         elif type(x) is not int or not -_FMAX <= x <= _FMAX:
+            return False
+    return True
+
+
+def _fast_counts(v: Any) -> bool:
+    """True if v is a list of at most MAX_FALLBACKS integers >= 0."""
+    if type(v) is not list or len(v) > MAX_FALLBACKS:
+        return False
+    for x in v:
+        if not (is_int(x) and x >= 0):
             return False
     return True
 
@@ -292,6 +304,7 @@ def check_observe(m: Any) -> None:
         and is_finite_number(m.get("t", _MISSING))
         and _fast_vector(m.get("v_meas"), 1)
         and ((s := m.get("seq")) is None or (is_int(s) and s >= 0))
+        and ((f := m.get("fallbacks", _MISSING)) is _MISSING or _fast_counts(f))
     ):
         return
     _generic_observe(m)
@@ -330,7 +343,7 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
             "settings": open_object, "samples": count, "updates": count, "model_size": count,
             "frozen": boolean, "error_rms": error_rms, "counters": COUNTERS, "learner_summary": open_object,
         },
-        {"compensating": boolean, "recorder": open_object},
+        {"compensating": boolean, "recorder": open_object, "delay": open_object, "pairing": open_object},
     ),
     "admin_ack": message(
         {"robot": robot_id, "op": enum(("reset", "freeze", "unfreeze", "snapshot")), "ok": const_true},
@@ -342,7 +355,7 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
             "config": obj(
                 {"learner": string, "params": open_object, "settings": open_object,
                  "tau": nonneg_finite, "tolerance": nonneg_finite},
-                {"history": positive_int},
+                {"history": positive_int, "tau_auto": boolean},
             ),
         }
     ),

@@ -60,6 +60,7 @@ class Observe(TypedDict, total=False):
     t: float
     v_meas: list[float]
     seq: int | None
+    fallbacks: list[int]
 
 
 class ErrorReply(TypedDict, total=False):
@@ -222,15 +223,20 @@ def encode_predict_reply(seq: int, t: float, delta_v: list[float], v_cmd: list[f
     })
 
 
-def observe(t: float, v_meas: Sequence[float], seq: int | None = None) -> Observe:
+def observe(t: float, v_meas: Sequence[float], seq: int | None = None,
+            fallbacks: Sequence[int] | None = None) -> Observe:
+    """``fallbacks``: seqs whose answer the robot did not get (docs/wire.md, "The applied Δv")."""
     msg: Observe = {"v": VERSION, "t": float(t), "v_meas": _floats(v_meas)}
     if seq is not None:
         msg["seq"] = int(seq)
+    if fallbacks:
+        msg["fallbacks"] = [int(s) for s in fallbacks]
     return msg
 
 
-def encode_observe(t: float, v_meas: Sequence[float], seq: int | None = None) -> bytes:
-    return encode(observe(t, v_meas, seq))  # type: ignore[arg-type]
+def encode_observe(t: float, v_meas: Sequence[float], seq: int | None = None,
+                   fallbacks: Sequence[int] | None = None) -> bytes:
+    return encode(observe(t, v_meas, seq, fallbacks))  # type: ignore[arg-type]
 
 
 def error_reply(code: str, message: str, seq: int | None = None) -> ErrorReply:
