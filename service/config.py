@@ -9,7 +9,8 @@
     [classes.ssl]
     preset = "ssl_omni"            # optional: start from a shipped preset (service/presets/*.toml)
     learner = "lwpr"               # lwpr | rls | sogp
-    tau = 0.1                      # s, command -> measurement delay (sender's clock)
+    tau = 0.1                      # s, command -> measurement delay (sender's clock); or "auto":
+                                   # measured online, the preset's tau until then (docs/wire.md)
     tolerance = 0.01               # s, pairing tolerance around t_meas - tau
     history = 2048                 # commands kept per robot for pairing
     [classes.ssl.params]           # learner hyper-parameters (merged over the preset's)
@@ -66,6 +67,8 @@ class RobotClass:
     tau: float
     tolerance: float
     history: int
+    tau_auto: bool = False
+    """tau = "auto": pairing follows the measured delay (service/delay.py), starting from ``tau``"""
 
     def make_compensator(self) -> Compensator:
         s = self.settings
@@ -80,6 +83,7 @@ class RobotClass:
             "tau": self.tau,
             "tolerance": self.tolerance,
             "history": self.history,
+            "tau_auto": self.tau_auto,
         }
 
 
@@ -199,10 +203,11 @@ def _robot_class(name: str, t: dict[str, Any]) -> RobotClass:
         settings = CompensatorSettings.from_dict(settings_d)
     except (ConfigError, TypeError) as exc:
         raise ConfigError(f"{path}.settings: {exc}") from None
-    tau = _number(t.get("tau", base.get("tau", 0.1)), f"{path}.tau", minimum=0.0)
+    tau_auto = t.get("tau") == "auto"  # the preset's (or the default) τ is the starting point
+    tau = _number(base.get("tau", 0.1) if tau_auto else t.get("tau", base.get("tau", 0.1)), f"{path}.tau", minimum=0.0)
     tolerance = _number(t.get("tolerance", base.get("tolerance", 0.01)), f"{path}.tolerance", minimum=0.0)
     history = _integer(t.get("history", base.get("history", 2048)), f"{path}.history", minimum=1)
-    cls = RobotClass(name, learner, params, settings, tau, tolerance, history)
+    cls = RobotClass(name, learner, params, settings, tau, tolerance, history, tau_auto)
     try:
         cls.make_compensator()  # parameter values are checked by the learner's constructor
     except (ConfigError, TypeError, ValueError) as exc:

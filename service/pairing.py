@@ -46,6 +46,7 @@ class CommandHistory:
         self._seqs: deque[int] = deque()
         self._states: deque[np.ndarray] = deque()
         self._dvs: deque[Any] = deque()
+        self._used: deque[bool] = deque()  # learned already: a command is labelled once (docs/wire.md)
         self.out_of_order = 0  # commands that arrived with an older stamp than the newest one
 
     def __len__(self) -> int:
@@ -66,25 +67,32 @@ class CommandHistory:
             self._seqs.insert(i, seq)
             self._states.insert(i, state)
             self._dvs.insert(i, delta_v)
+            self._used.insert(i, False)
         else:
             times.append(t)
             self._seqs.append(seq)
             self._states.append(state)
             self._dvs.append(delta_v)
+            self._used.append(False)
         while len(times) > self.capacity:
             times.popleft()
             self._seqs.popleft()
             self._states.popleft()
             self._dvs.popleft()
+            self._used.popleft()
 
     def _command(self, i: int) -> Command:
         return Command(self._times[i], self._seqs[i], self._states[i], self._dvs[i])
 
     def match(self, t_meas: float, tau: float, tolerance: float) -> Command | None:
         """The command nearest to t_meas − tau, or None if none lies within tolerance."""
+        i = self.nearest(t_meas - tau, tolerance)
+        return None if i is None else self._command(i)
+
+    def nearest(self, target: float, tolerance: float) -> int | None:
+        """Index of the command nearest to ``target``, or None if none lies within tolerance."""
         if not self._times:
             return None
-        target = t_meas - tau
         times = self._times
         # Measurements mostly answer recent commands: search from the newest end.
         n = len(times)
@@ -97,18 +105,61 @@ class CommandHistory:
             best = i if abs(times[i] - target) < abs(times[i - 1] - target) else i - 1
         if abs(times[best] - target) > tolerance:
             return None
-        return self._command(best)
+        return best
 
     def by_seq(self, seq: int) -> Command | None:
         """The command with this sequence number, if still held (newest first)."""
+        i = self.find_seq(seq)
+        return None if i is None else self._command(i)
+
+    def find_seq(self, seq: int, depth: int | None = None) -> int | None:
+        """Index of the newest command with this seq among the newest ``depth`` (all if None)."""
         seqs = self._seqs
-        for i in range(len(seqs) - 1, -1, -1):
+        stop = -1 if depth is None else max(-1, len(seqs) - 1 - depth)
+        for i in range(len(seqs) - 1, stop, -1):
             if seqs[i] == seq:
-                return self._command(i)
+                return i
         return None
 
+    def command(self, i: int) -> Command:
+        return self._command(i)
+
+    def is_used(self, i: int) -> bool:
+        return self._used[i]
+
+    def set_used(self, i: int) -> None:
+        self._used[i] = True
+
+    def set_delta_v(self, i: int, delta_v: Any) -> None:
+        """Replace the Δv of command i by the one the robot really received (docs/wire.md)."""
+        self._dvs[i] = delta_v
+
+    @property
+    def newest_t(self) -> float | None:
+        return self._times[-1] if self._times else None
+
+    @property
+    def newest_seq(self) -> int | None:
+        return self._seqs[-1] if self._seqs else None
+
+    def recent(self, since: float, n_axes: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps, v_cmd = v_des + Δv applied) of the commands stamped >= since, oldest first."""
+        times = self._times
+        k = len(times) - bisect.bisect_left(times, since)
+        if k <= 0:
+            return np.zeros(0), np.zeros((0, n_axes))
+        n = len(times)
+        ts = np.fromiter((times[i] for i in range(n - k, n)), dtype=np.float64, count=k)
+        states = self._states
+        dvs = self._dvs
+        u = np.empty((k, n_axes))
+        for row, i in enumerate(range(n - k, n)):
+            u[row] = states[i][:n_axes]
+            u[row] += dvs[i]
+        return ts, u
+
     def clear(self) -> None:
-        for column in (self._times, self._seqs, self._states, self._dvs):
+        for column in (self._times, self._seqs, self._states, self._dvs, self._used):
             column.clear()
 
     def summary(self) -> dict[str, Any]:

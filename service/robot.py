@@ -25,6 +25,7 @@ from ffcomp.schemas.errors import MessageError
 from ffcomp.service.compensator import Compensator
 from ffcomp.service.config import RobotClass
 from ffcomp.service.errors import ConfigError
+from ffcomp.service.pairer import Pairer
 from ffcomp.service.pairing import CommandHistory
 
 
@@ -97,7 +98,8 @@ class RobotSlot:
         s = cls.settings
         self.n_axes = s.n_axes
         self.working = working if working is not None else cls.make_compensator()
-        self.history = CommandHistory(cls.history)
+        self.pairer = Pairer(tau=cls.tau, tolerance=cls.tolerance, capacity=cls.history, n_axes=s.n_axes,
+                             tau_auto=cls.tau_auto)
         self.n = n
         self.counters = Counters()
         self.dirty = False
@@ -107,6 +109,10 @@ class RobotSlot:
         self._learner_summary: dict[str, Any] = {}
         self._summary_time = -1e9
         self.published: PublishedModel = self._snapshot()
+
+    @property
+    def history(self) -> CommandHistory:
+        return self.pairer.history
 
     # ------------------------------------------------------------------ predict side (any thread)
     def state_from(self, req: dict[str, Any]) -> np.ndarray:
@@ -166,6 +172,8 @@ class RobotSlot:
             "compensating": bool(s["compensating"]),
             "error_rms": [float(x) for x in s["error_rms"]], "counters": self.counters.as_dict(),
             "learner_summary": _jsonable(s["learner"]),
+            "delay": _jsonable(self.pairer.summary()),
+            "pairing": {**self.pairer.counts.as_dict(), "held": self.pairer.held},
         }
 
     def fleet_entry(self) -> dict[str, Any]:

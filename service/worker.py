@@ -27,6 +27,7 @@ import numpy as np
 
 from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.recording.records import sample_record_of
+from ffcomp.service.pairer import Pair
 from ffcomp.service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
@@ -187,9 +188,16 @@ class LearningWorker:
                 break
             try:
                 if type(item) is tuple:
-                    slot.history.add_values(*item)
-                elif self._learn(slot, item):
+                    pairs = slot.pairer.command(*item)  # may release observes that came early
+                else:
+                    pairs = slot.pairer.observe(item)
+                    slot.counters.unpaired = slot.pairer.unpaired
+                for pair in pairs:
+                    self._learn(slot, pair)
+                if pairs:
                     touched.add(slot)
+                if slot.pairer.events:
+                    self._pairing_events(slot)
             except Exception as exc:  # a bug must not kill learning for every robot
                 self.internal_errors += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
@@ -210,16 +218,11 @@ class LearningWorker:
                 log.exception("recording %d samples failed", len(samples))
         return touched
 
-    def _learn(self, slot: RobotSlot, obs: dict[str, Any]) -> bool:
-        cls = slot.cls
-        seq = obs.get("seq")
-        hist = slot.history
-        cmd = hist.by_seq(seq) if seq is not None else hist.match(obs["t"], cls.tau, cls.tolerance)
-        if cmd is None:
-            slot.counters.unpaired += 1
-            return False
+    def _learn(self, slot: RobotSlot, pair: Pair) -> None:
+        """Learn one pair (service/pairer.py); its Δv is the one the robot really received."""
+        cmd, obs = pair.cmd, pair.obs
         v_meas = np.array(obs["v_meas"], dtype=np.float64)
-        delta_v = cmd.delta_v
+        delta_v = pair.delta_v
         if type(delta_v) is tuple:  # predict pushes the Python floats it answered (see Server._predict)
             delta_v = np.array(delta_v, dtype=np.float64)
         res = slot.working.learn(cmd.state, delta_v, v_meas)
@@ -229,7 +232,13 @@ class LearningWorker:
         if self._recording:  # the arrays are fresh per sample: the recorder may keep them as they are
             self._learned.append((slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v, v_meas,
                                   res.label, res.error, res.learned))
-        return True
+
+    def _pairing_events(self, slot: RobotSlot) -> None:
+        events, slot.pairer.events = slot.pairer.events, []
+        for event, message, detail in events:
+            log.warning("robot %s: %s", slot.robot, message)
+            self.recorder.record("event", slot.robot, {"v": 1, "event": event, "message": message,
+                                                       "detail": {"n": slot.n, **detail}}, time.time_ns())
 
     def _samples_as_records(self, samples: list[tuple], log_time_ns: int) -> None:
         for s in samples:

@@ -176,8 +176,10 @@ def test_robots_are_isolated(raw) -> None:
     run_disturbed_loop(raw, "iso-a", 300, t0=0.0, gain=np.array([0.5, 0.5, 0.5]), offset=np.zeros(3))
     raw.wait_info("iso-a", lambda i: i["samples"] == 290)
     after = raw.info("iso-b")
-    # counters (this robot's own predicts) and the server-wide recorder stats move; the model must not
-    assert {**after, "counters": None, "recorder": None} == {**before, "counters": None, "recorder": None}
+    # counters and pairing (this robot's own predicts: a gap of 1 s in its stamps) and the server-wide
+    # recorder stats move; the model must not
+    ignore = {"counters": None, "recorder": None, "pairing": None}
+    assert {**after, **ignore} == {**before, **ignore}
     assert after["counters"] == {**before["counters"], "predicts": 2}
     pred_after = raw.predict("iso-b", 3.0, 3, v, a)
     assert pred_after["delta_v"] == pred_before["delta_v"] and pred_after["model"] == pred_before["model"]
@@ -192,22 +194,24 @@ def test_delay_pairing_picks_the_command_tau_earlier_by_sender_time(raw) -> None
     for robot, t_meas, seq, want_j in (
         ("pair-time", T + 0.03 + 0.1 + 0.002, None, 3),  # nearest to t - tau, within tolerance
         ("pair-time2", T + 0.07 + 0.1 - 0.003, None, 7),
-        ("pair-seq", T + 5.0, 5, 5),  # seq given: pairs by seq whatever the stamp
+        ("pair-seq", T + 0.07 + 0.1, 5, 5),  # seq given: seq wins over the stamp (by time: 7), docs/wire.md
     ):
         for j in range(10):
             raw.predict(robot, T + j * 0.01, j, [0.1 * j, 0.0, 0.5])
         raw.observe(robot, t_meas, [0.0, 0.0, 0.0], seq=seq)
         info = raw.wait_info(robot, lambda i: i["samples"] == 1)
         assert info["error_rms"] == pytest.approx([0.1 * want_j, 0.0, 0.5]), robot
-    # 5 ms from the nearest command with a 4 ms tolerance: counted, not learned
+    # none of these is learned (docs/wire.md, "Pairing rules"); each is counted or held
     robot = "pair-none"
     for j in range(10):
         raw.predict(robot, T + j * 0.01, j, [0.1 * j, 0.0, 0.5])
-    raw.observe(robot, T + 0.105 + 0.1, [0.0, 0.0, 0.0])  # 5 ms after the last command's slot
-    raw.observe(robot, T - 1.0, [0.0, 0.0, 0.0])  # long before any command
-    raw.observe(robot, T + 1.0, [0.0, 0.0, 0.0], seq=777)  # a seq never issued
-    info = raw.wait_info(robot, lambda i: i["counters"]["unpaired"] == 3)
+    raw.observe(robot, T + 0.105 + 0.1, [0.0, 0.0, 0.0])  # 15 ms after the newest command: held for its command
+    raw.observe(robot, T - 1.0, [0.0, 0.0, 0.0])  # a clock step back: history and held observe dropped
+    raw.observe(robot, T + 1.0, [0.0, 0.0, 0.0], seq=777)  # a seq no command has yet (none left): held
+    info = raw.wait_info(robot, lambda i: i["counters"]["unpaired"] + i["pairing"]["held"] == 3)
     assert info["counters"]["paired"] == 0 and info["samples"] == 0 and info["updates"] == 0
+    p = info["pairing"]
+    assert p["clock_steps"] == 1 and p["early_held"] == 2 and p["early_expired"] == 1 and p["held"] == 1
 
 
 # --------------------------------------------------------------------------- malformed input

@@ -64,21 +64,26 @@ def test_worker_pairs_by_sender_time_and_by_seq() -> None:
         for j in range(20):  # commands every 10 ms; command j has v_des x = j/10
             state = np.array([j / 10, 0.0, 0.5, 0.0, 0.0, 0.0])
             w.push_command(slot, (T + j * 0.01, j, state, np.zeros(3)))
-        cases = [  # (t_meas, seq, expected command j or None)
+        cases = [  # (t_meas, seq, expected command j or None), by the rules of docs/wire.md
             (T + 0.05 + 0.1, None, 5),
-            (T + 0.05 + 0.1 + 0.0039, None, 5),  # inside the tolerance
+            (T + 0.05 + 0.1 + 0.0039, None, None),  # command 5 again: a command is learned once
             (T + 0.06 + 0.1 - 0.0035, None, 6),  # nearest (6.5 ms from command 5)
             (T + 0.05 + 0.1 + 0.0045, None, None),  # 4.5 ms from command 5, 5.5 ms from 6: none
-            (T + 0.19 + 0.1 + 0.0041, None, None),  # after the newest command, beyond tolerance
-            (T - 5.0, None, None),
-            (T + 99.0, 12, 12),  # seq wins over time
+            (T + 0.13 + 0.1, 12, 12),  # seq wins over time (by time: command 13)
             (T + 0.05 + 0.1, 999, None),  # unknown seq: not paired by time either
+            (T + 0.19 + 0.1 + 0.0041, None, "held"),  # after the newest command: held for it
+            (T + 99.0, 14, None),  # seq 14, but 99 s after it: implausible, refused
         ]
         for t_meas, seq, _ in cases:
             w.push_observe(slot, codec.observe(t_meas, [0.0, 0.0, 0.0], seq))
-        _wait(lambda: slot.counters.paired + slot.counters.unpaired == len(cases))
+        _wait(lambda: slot.counters.paired + slot.counters.unpaired + slot.pairer.held == len(cases))
     finally:
         w.stop()
+    assert slot.pairer.held == 1
+    pairing = slot.pairer.counts.as_dict()
+    assert pairing["duplicates"] == 1 and pairing["seq_unknown"] == 1 and pairing["seq_t_mismatch"] == 1
+    assert pairing["no_command"] == 1 and pairing["early_held"] == 1
+    cases = [c for c in cases if c[2] != "held"]
     paired = [j for _, _, j in cases if j is not None]
     assert slot.counters.paired == len(paired) and slot.counters.unpaired == len(cases) - len(paired)
     samples = rec.of("sample", "pair-x")

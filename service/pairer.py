@@ -1,0 +1,249 @@
+"""The pairing rules of docs/wire.md ("Pairing rules"): which command a measurement answers.
+
+One :class:`Pairer` per robot, owned by the learning worker (the in-process simulation uses the
+same class). It holds the robot's :class:`~ffcomp.service.pairing.CommandHistory`, applies the
+client's fallback notices (the Δv really applied), watches the sender's clock for steps, holds
+observes that arrive before their command, learns each command once, and feeds the delay
+estimator. Pure: no clock of its own, no I/O.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ffcomp.service.delay import CONFIDENT, DelayEstimator
+from ffcomp.service.pairing import Command, CommandHistory
+
+CLOCK_STEP = 0.25  # s: a stamp this far behind the newest one of its kind is a clock step (docs/wire.md)
+SEQ_SLACK = 0.25  # s: with seq, t_meas - t_cmd may exceed τ by this much at most
+HOLD = 0.1  # s: an observe at most this far ahead of the newest command is held for it
+HOLD_MAX = 32  # observes held per robot
+SEQ_AHEAD = 64  # an unknown seq at most this far past the newest one is early, not wrong
+FALLBACK_WAIT = 64  # commands a fallback notice waits for its (late) command
+TAU_WARN_PERIODS = 1.5  # the estimate and the configured τ this many command periods apart: an event
+
+
+@dataclass(frozen=True, slots=True)
+class Pair:
+    """One learning sample: the command, the Δv applied with it, the measurement."""
+
+    cmd: Command
+    delta_v: Any
+    obs: dict[str, Any]
+
+
+class PairingCounts:
+    """Why observes were or were not learned (docs/wire.md); ``unpaired`` is their total."""
+
+    __slots__ = ("duplicates", "early_held", "early_paired", "early_expired", "ahead", "seq_unknown",
+                 "seq_t_mismatch", "no_command", "clock_steps", "clock_gaps", "clock_skipped", "fallbacks")
+
+    def __init__(self) -> None:
+        for k in self.__slots__:
+            setattr(self, k, 0)
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+class Pairer:
+    def __init__(self, *, tau: float, tolerance: float, capacity: int, n_axes: int, tau_auto: bool = False) -> None:
+        self.history = CommandHistory(capacity)
+        self.tolerance = float(tolerance)
+        self.n_axes = n_axes
+        self.delay = DelayEstimator(tau, n_axes, auto=tau_auto)
+        self.counts = PairingCounts()
+        self.unpaired = 0  # observes that gave no sample, every reason together
+        self._held: deque[dict[str, Any]] = deque()
+        self._fallback_wait: dict[int, int] = {}  # seq -> commands still to wait for it
+        self._obs_t: float | None = None  # newest observe stamp (clock-step check)
+        self._epoch: float | None = None  # first command stamp after a detected step or gap
+        self._zero = (0.0,) * n_axes
+        self.events: list[tuple[str, str, dict[str, Any]]] = []  # (event, message, detail), drained by the worker
+        self._warned_tau = False
+
+    @property
+    def tau(self) -> float:
+        """The τ pairing uses now (configured, or the estimate with ``tau = "auto"``)."""
+        return self.delay.tau
+
+    @property
+    def held(self) -> int:
+        return len(self._held)
+
+    def clear(self) -> None:
+        """Forget commands, held observes and the delay window (a reset of the robot)."""
+        self.history.clear()
+        self._held.clear()
+        self._fallback_wait.clear()
+        self._obs_t = self._epoch = None
+        self.delay.reset()
+
+    # ------------------------------------------------------------------ commands
+    def command(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> list[Pair]:
+        """Remember a command (what predict answered); the held observes it releases."""
+        hist = self.history
+        newest = hist.newest_t
+        if newest is not None:
+            if t < newest - CLOCK_STEP:  # the sender's clock stepped back: old stamps mean nothing now
+                self.counts.clock_steps += 1
+                self.events.append(("clock_step", f"command stamps went back {newest - t:.3f} s: a new clock epoch",
+                                    {"from": newest, "to": t, "side": "predict"}))
+                self._new_epoch(t)
+            elif t > newest + CLOCK_STEP:  # a forward step, or a pause: commands before it are stale
+                self.counts.clock_gaps += 1
+                self._epoch = t
+        elif self._epoch is None:
+            self._epoch = t
+        if self._fallback_wait:
+            if self._fallback_wait.pop(seq, None) is not None:
+                delta_v = self._zero
+                self.counts.fallbacks += 1
+            self._age_fallbacks()
+        hist.add_values(t, seq, state, delta_v)
+        return self._release() if self._held else []
+
+    def _new_epoch(self, t: float | None) -> None:
+        for _ in range(len(self._held)):  # they wait for commands of the old clock
+            self._give_up("early_expired")
+        self._held.clear()
+        self.history.clear()
+        self._fallback_wait.clear()
+        self.delay.reset()
+        self._epoch = t
+
+    def _age_fallbacks(self) -> None:
+        for s in list(self._fallback_wait):
+            left = self._fallback_wait[s] - 1
+            if left <= 0:
+                del self._fallback_wait[s]
+            else:
+                self._fallback_wait[s] = left
+
+    def mark_fallbacks(self, seqs: list[int]) -> None:
+        """The client used v_des unchanged for these seqs: their applied Δv is zero."""
+        hist = self.history
+        for s in seqs:
+            i = hist.find_seq(s, depth=4 * FALLBACK_WAIT)
+            if i is not None:
+                hist.set_delta_v(i, self._zero)
+                self.counts.fallbacks += 1
+            elif len(self._fallback_wait) < 4 * FALLBACK_WAIT:  # its command has not arrived yet
+                self._fallback_wait[s] = FALLBACK_WAIT
+
+    # ------------------------------------------------------------------ observes
+    def observe(self, obs: dict[str, Any]) -> list[Pair]:
+        """Pair one measurement (after applying its fallback notices); [] or [Pair]."""
+        fb = obs.get("fallbacks")
+        if fb:
+            self.mark_fallbacks(fb)
+        t = obs["t"]
+        last = self._obs_t
+        if last is not None and t < last - CLOCK_STEP:
+            # stamps went back: the commands held were stamped by the old clock
+            self.counts.clock_steps += 1
+            self.counts.clock_skipped += 1
+            self.unpaired += 1
+            self.events.append(("clock_step", f"observe stamps went back {last - t:.3f} s: a new clock epoch",
+                                {"from": last, "to": t, "side": "observe"}))
+            self._new_epoch(None)
+            self._obs_t = t
+            return []
+        if last is None or t > last:
+            self._obs_t = t
+        verdict = self._try(obs)
+        if type(verdict) is Pair:
+            out = [verdict]
+        elif verdict == "early":
+            self.counts.early_held += 1
+            self._held.append(obs)
+            if len(self._held) > HOLD_MAX:
+                self._held.popleft()
+                self._give_up("early_expired")
+            out = []
+        else:
+            self._give_up(verdict)
+            out = []
+        if self.delay.add(t, obs["v_meas"]):
+            ts, u = self.history.recent(t - 8.0, self.n_axes)
+            self._check_tau(self.delay.update(ts, u))
+        return out
+
+    def _check_tau(self, st: Any) -> None:
+        """One event when a confident estimate and the configured τ part by > 1.5 periods (and back)."""
+        d = self.delay
+        if st.estimate is None or not st.period or st.confidence < CONFIDENT:
+            return
+        off = abs(st.estimate - d.configured) > TAU_WARN_PERIODS * st.period
+        if off != self._warned_tau:
+            self._warned_tau = off
+            what = "differs from" if off else "agrees again with"
+            self.events.append(("tau_mismatch" if off else "tau_agrees",
+                                f"measured delay {st.estimate * 1e3:.1f} ms {what} the configured tau "
+                                f"{d.configured * 1e3:.1f} ms (period {st.period * 1e3:.1f} ms)",
+                                {"tau": d.configured, "tau_estimate": st.estimate, "confidence": st.confidence,
+                                 "period": st.period, "tau_used": d.tau, "auto": d.auto}))
+
+    def _give_up(self, reason: str) -> None:
+        setattr(self.counts, reason, getattr(self.counts, reason) + 1)
+        self.unpaired += 1
+
+    def _release(self) -> list[Pair]:
+        out: list[Pair] = []
+        keep: deque[dict[str, Any]] = deque()
+        for obs in self._held:
+            v = self._try(obs)
+            if type(v) is Pair:
+                self.counts.early_paired += 1
+                out.append(v)
+            elif v == "early":
+                keep.append(obs)
+            else:
+                self._give_up("early_expired")
+        self._held = keep
+        return out
+
+    def _try(self, obs: dict[str, Any]) -> Pair | str:
+        """A Pair, or the reason there is none ("early": wait for the command)."""
+        hist = self.history
+        t = obs["t"]
+        tau = self.delay.tau
+        tol = self.tolerance
+        seq = obs.get("seq")
+        if seq is not None:
+            i = hist.find_seq(seq)
+            if i is None:
+                newest = hist.newest_seq
+                if newest is None or newest < seq <= newest + SEQ_AHEAD:
+                    return "early"
+                return "seq_unknown"
+            lag = t - hist._times[i]  # noqa: SLF001
+            if not -tol <= lag <= tau + SEQ_SLACK:  # seq wins, but t must be plausible for it
+                return "seq_t_mismatch"
+        else:
+            target = t - tau
+            newest = hist.newest_t
+            if newest is None or target > newest + tol:
+                return "early" if newest is not None and target <= newest + HOLD else "ahead"
+            if self._epoch is not None and target < self._epoch - tol and t >= self._epoch:
+                return "clock_skipped"  # measured after a step/gap, its command would be from before it
+            i = hist.nearest(target, tol)
+            if i is None:
+                return "no_command"
+        if hist.is_used(i):
+            return "duplicates"
+        hist.set_used(i)
+        cmd = hist.command(i)
+        return Pair(cmd, cmd.delta_v, obs)
+
+    def summary(self) -> dict[str, Any]:
+        d = self.delay
+        st = d.state
+        return {
+            "tau": d.configured, "tau_auto": d.auto, "tau_used": d.tau, "tau_estimate": st.estimate,
+            "confidence": st.confidence, "period": st.period, "windows": st.windows,
+        }
+
