@@ -4,8 +4,9 @@ Two implementations share one interface, so an experiment swaps one for the othe
 changes:
 
 * :class:`LocalCompensation` — the pure core in this process, wired exactly as the server wires it
-  (predict → remember the command in a :class:`~ffcomp.service.pairing.CommandHistory` → a measurement
-  stamped t answers the command issued at t − τ → ``Compensator.learn``);
+  (predict → remember the command in the robot's :class:`~ffcomp.service.pairer.Pairer` → a
+  measurement stamped t answers the command issued at t − τ, by the rules of docs/wire.md →
+  ``Compensator.learn`` with the Δv really applied);
 * ``sim.remote.ServerCompensation`` — the real client against a real server process.
 
 All stamps are the sender's (the AI host's) clock, never the receiver's.
@@ -19,7 +20,7 @@ from typing import Protocol
 import numpy as np
 
 from ffcomp.service.compensator import Compensator
-from ffcomp.service.pairing import Command, CommandHistory
+from ffcomp.service.pairer import Pairer
 
 
 class Compensation(Protocol):
@@ -102,13 +103,30 @@ class NoCompensation:
 
 
 class LocalCompensation:
-    """The compensator in-process, paired by the sender's stamps like the server does."""
+    """The compensator in-process, paired by the sender's stamps like the server does.
 
-    def __init__(self, compensator: Compensator, tau: float, tolerance: float, history: int = 4096) -> None:
+    ``fallback_p``: share of predicts whose answer the simulated client does not get in time (a
+    timeout): the robot receives v_des unchanged, as with the real client. ``report_fallbacks``:
+    the client tells the pairer so (today's client does, docs/wire.md); False is a client of the
+    old contract, whose fallbacks are learned as if the answered Δv had been applied.
+    ``tau_auto``: pairing follows the measured delay (service/delay.py), starting from ``tau``.
+    """
+
+    def __init__(self, compensator: Compensator, tau: float, tolerance: float, history: int = 4096, *,
+                 fallback_p: float = 0.0, report_fallbacks: bool = True, tau_auto: bool = False,
+                 rng: np.random.Generator | None = None) -> None:
         self.compensator = compensator
-        self.tau = tau
         self.tolerance = tolerance
-        self.history = CommandHistory(history)
+        self.pairer = Pairer(tau=tau, tolerance=tolerance, capacity=history, n_axes=compensator.settings.n_axes,
+                             tau_auto=tau_auto)
+        self.history = self.pairer.history
+        self.fallback_p = float(fallback_p)
+        self.report_fallbacks = report_fallbacks
+        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._not_applied: list[int] = []
+        self.learned: list[tuple[float, float]] = []  # (t_cmd, t_meas) of every sample learned
+        self.tau_changes: list[tuple[int, float]] = []  # (predicts so far, τ in use) whenever τ changed
+        self._predicts = 0
         self._seq = 0
         self._warm_up()
         self._timed = _TimedLearner(compensator.learner)
@@ -132,6 +150,7 @@ class LocalCompensation:
         self._update = _Timer()
         self._unpaired = 0
         self._paired = 0
+        self._fallbacks = 0
         self._dv_abs = 0.0
 
     def predict(self, t: float, v_des: np.ndarray, a_des: np.ndarray, extra: np.ndarray | None) -> np.ndarray:
@@ -141,19 +160,38 @@ class LocalCompensation:
         if pred.compensating:  # only these calls reach the learner (Table 1 times the learner)
             self._predict.add(elapsed)
         self._seq += 1
-        self.history.add(Command(t, self._seq, pred.state, pred.delta_v))
+        self._predicts += 1
+        self._learn(self.pairer.command(t, self._seq, pred.state, pred.delta_v))
+        if self.fallback_p and self._rng.random() < self.fallback_p:
+            self._fallbacks += 1  # answered and remembered, but too late: the robot gets v_des
+            self._not_applied.append(self._seq)
+            return np.array(v_des, dtype=float)
         return pred.v_cmd
 
+    @property
+    def tau(self) -> float:
+        return self.pairer.tau
+
     def observe(self, t: float, v_meas: np.ndarray) -> None:
-        cmd = self.history.match(t, self.tau, self.tolerance)
-        if cmd is None:
-            self._unpaired += 1
-            return
-        self._paired += 1
-        t0 = time.perf_counter()
-        result = self.compensator.learn(cmd.state, cmd.delta_v, v_meas)
-        if result.learned:
-            self._update.add(time.perf_counter() - t0)
+        obs: dict = {"t": t, "v_meas": v_meas.tolist()}
+        if self._not_applied and self.report_fallbacks:
+            obs["fallbacks"] = self._not_applied
+        self._not_applied = []
+        before, tau = self.pairer.unpaired, self.pairer.tau
+        self._learn(self.pairer.observe(obs))
+        self._unpaired += self.pairer.unpaired - before
+        if self.pairer.tau != tau:
+            self.tau_changes.append((self._predicts, self.pairer.tau))
+
+    def _learn(self, pairs: list) -> None:
+        for pair in pairs:
+            self._paired += 1
+            self.learned.append((pair.cmd.t, pair.obs["t"]))
+            t0 = time.perf_counter()
+            result = self.compensator.learn(pair.cmd.state, np.asarray(pair.delta_v, dtype=float),
+                                            np.asarray(pair.obs["v_meas"], dtype=float))
+            if result.learned:
+                self._update.add(time.perf_counter() - t0)
 
     def set_learning(self, on: bool) -> None:
         if on:
@@ -177,6 +215,10 @@ class LocalCompensation:
             "n_update": self._update.n,
             "paired": self._paired,
             "unpaired": self._unpaired,
+            "fallbacks": self._fallbacks,
+            "tau_used": self.pairer.tau,
+            "tau_estimate": self.pairer.delay.state.estimate,
+            "tau_confidence": self.pairer.delay.state.confidence,
             "model_size": summary.get("model_size"),
             "samples": self.compensator.learner_samples,
         }
