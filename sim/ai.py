@@ -114,17 +114,20 @@ class LocalCompensation:
 
     def __init__(self, compensator: Compensator, tau: float, tolerance: float, history: int = 4096, *,
                  fallback_p: float = 0.0, report_fallbacks: bool = True, tau_auto: bool = False,
-                 rng: np.random.Generator | None = None) -> None:
+                 rng: np.random.Generator | None = None, fallback_burst: int = 1) -> None:
         self.compensator = compensator
         self.tolerance = tolerance
         self.pairer = Pairer(tau=tau, tolerance=tolerance, capacity=history, n_axes=compensator.settings.n_axes,
                              tau_auto=tau_auto)
         self.history = self.pairer.history
         self.fallback_p = float(fallback_p)
+        self.fallback_burst = int(fallback_burst)  # ticks one timeout episode lasts (a server stall)
+        self._burst_left = 0
         self.report_fallbacks = report_fallbacks
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self._not_applied: list[int] = []
-        self.learned: list[tuple[float, float]] = []  # (t_cmd, t_meas) of every sample learned
+        self.learned: list[tuple[int, int]] = []  # (command seq, observe number) of every sample learned
+        self._observes = 0
         self.tau_changes: list[tuple[int, float]] = []  # (predicts so far, τ in use) whenever τ changed
         self._predicts = 0
         self._seq = 0
@@ -162,18 +165,30 @@ class LocalCompensation:
         self._seq += 1
         self._predicts += 1
         self._learn(self.pairer.command(t, self._seq, pred.state, pred.delta_v))
-        if self.fallback_p and self._rng.random() < self.fallback_p:
+        if self.fallback_p and self._fell_back():
             self._fallbacks += 1  # answered and remembered, but too late: the robot gets v_des
             self._not_applied.append(self._seq)
             return np.array(v_des, dtype=float)
         return pred.v_cmd
+
+    def _fell_back(self) -> bool:
+        """This tick's answer comes too late; episodes of fallback_burst ticks, fallback_p of all ticks."""
+        if self._burst_left > 0:
+            self._burst_left -= 1
+            return True
+        b, p = self.fallback_burst, self.fallback_p
+        if self._rng.random() < p / (b * (1.0 - p) + p):  # episode starts: share of ticks p on average
+            self._burst_left = b - 1
+            return True
+        return False
 
     @property
     def tau(self) -> float:
         return self.pairer.tau
 
     def observe(self, t: float, v_meas: np.ndarray) -> None:
-        obs: dict = {"t": t, "v_meas": v_meas.tolist()}
+        self._observes += 1
+        obs: dict = {"t": t, "v_meas": v_meas.tolist(), "i": self._observes}  # "i": ours, the pairer ignores it
         if self._not_applied and self.report_fallbacks:
             obs["fallbacks"] = self._not_applied
         self._not_applied = []
@@ -186,7 +201,7 @@ class LocalCompensation:
     def _learn(self, pairs: list) -> None:
         for pair in pairs:
             self._paired += 1
-            self.learned.append((pair.cmd.t, pair.obs["t"]))
+            self.learned.append((pair.cmd.seq, pair.obs["i"]))
             t0 = time.perf_counter()
             result = self.compensator.learn(pair.cmd.state, np.asarray(pair.delta_v, dtype=float),
                                             np.asarray(pair.obs["v_meas"], dtype=float))

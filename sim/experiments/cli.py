@@ -8,10 +8,10 @@ import sys
 import time
 from pathlib import Path
 
-from ffcomp.sim.experiments import malfunction, ramp, timing, tracking
+from ffcomp.sim.experiments import malfunction, ramp, signal, timing, tracking
 from ffcomp.sim.experiments.common import Options, write_json
 
-NAMES = ("tracking", "timing", "malfunction", "ramp", "all")
+NAMES = ("tracking", "timing", "malfunction", "ramp", "signal", "all")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -65,6 +65,9 @@ def run_named(name: str, opts: Options, page: Path | None = None) -> tuple[list[
     if name == "ramp":
         res = ramp.run(opts)
         return ramp.write(res, out), ramp.markdown(res)
+    if name == "signal":  # issue 14, in-process only (the timeout and the delay are the simulated link's)
+        res = signal.run(opts)
+        return signal.write(res, out), signal.markdown(res)
     return run_all(opts, page)
 
 
