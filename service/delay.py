@@ -1,23 +1,24 @@
 """The command -> measurement delay τ of one robot, measured online from its own traffic.
 
 A robot executes the command it received τ_cmd after it was sent and the measurement of that motion
-is stamped τ_meas later, so the measured velocity *changes* follow the commanded velocity changes
-(v_des + Δv actually applied) by τ = τ_cmd + τ_meas, on the sender's clock. Over a sliding window
-of measurements this estimator correlates the measured changes with the commanded changes shifted
-by each candidate lag and takes the lag of the highest correlation (refined between grid points by
-a parabola). Differences, not the velocities themselves: a smooth trajectory makes the correlation
-of velocities almost flat in the lag, while its changes (accelerations, the heading controller's
-corrections, compensation steps) line up sharply.
+is stamped τ_meas later, so on the sender's clock the measured velocity follows the commanded one
+(v_des + Δv actually applied) by τ = τ_cmd + τ_meas, smoothed by the robot's own response. The
+estimator explains each window of measurements by the commands through a dead time L and a first
+order lag T (the motors), ``v_meas(t) ≈ g·y(t − L) + b`` with ``y`` the commands low-passed with
+time constant T, per axis, and keeps the (T, L) that leaves the least unexplained variance
+(1 − ρ², summed over the axes), summed over the recent windows with forgetting. Modelling T is what
+makes L the dead time: fitting the delay alone also absorbs the motors' lag (measured in the SSL
+simulation: 150-170 ms for a true delay of 130 ms with 25 ms motors).
 
 Lags shorter than ``MIN_LAG_PERIODS`` command periods are not searched: an AI that steers on the
 measured pose (a heading controller, position feedback) puts each frame's noise into its next
 commands, and the same noise is in the velocity measured from that frame, so commands and
-measurements correlate at lags of about zero whatever the robot's delay (measured in the SSL
-simulation: a peak at 20 ms with a true delay of 130 ms). No radio + vision link is that fast.
+measurements correlate at lags of about zero whatever the robot's delay. No radio + vision link is
+that fast.
 
-Confidence: the share of the last ``VOTES`` windows whose significant peak lies within one command
-period of their median. ``tau = "auto"`` (docs/wire.md, "Delay") follows the median only when the
-confidence reaches ``CONFIDENT``, by at most ``MAX_STEP`` command periods per window and within
+Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
+periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
+the confidence reaches ``CONFIDENT``, by at most ``MAX_STEP`` command periods per window and within
 [``lo``, ``hi``]. Pure: numpy only, called by the learning worker (never on the predict path).
 """
 from __future__ import annotations
@@ -32,16 +33,18 @@ WINDOW = 6.0  # s of measurements per estimate
 EVERY = 1.0  # s of measurement stamps between estimates
 VOTES = 5  # windows whose agreement makes the confidence
 CONFIDENT = 0.8  # share of agreeing windows before "auto" moves
-Z_MIN = 6.0  # a peak counts when its correlation is this many standard errors above zero
 MAX_STEP = 0.5  # command periods "auto" may move per window
 MIN_MEAS = 100  # measurements in a window before it is used
 MIN_LAG_PERIODS = 3  # shorter lags are not considered: see the module doc
+LAG_PERIODS = (0, 1, 2, 3, 5, 8)  # first-order time constants tried, in command periods
+MEMORY = 30.0  # s: windows this old weigh 1/e in the estimate
+AGREE_PERIODS = 1.5  # a window agrees with the estimate when its best lag is this close
 
 
 @dataclass(frozen=True, slots=True)
 class DelayState:
     estimate: float | None
-    """median of the agreeing windows' peaks (s), None until one window was significant"""
+    """the dead time that best explains the recent windows (s), None until one was usable"""
     confidence: float
     """share of the last VOTES windows within one period of the estimate"""
     period: float | None
@@ -65,6 +68,8 @@ class DelayEstimator:
         self._t: deque[float] = deque(maxlen=capacity)
         self._v: deque[list[float]] = deque(maxlen=capacity)
         self._votes: deque[float] = deque(maxlen=VOTES)
+        self._sum: np.ndarray | None = None  # score tables summed with forgetting
+        self._lags: np.ndarray | None = None
         self._next = -math.inf
         self.state = DelayState(None, 0.0, None, 0)
 
@@ -73,6 +78,7 @@ class DelayEstimator:
         self._t.clear()
         self._v.clear()
         self._next = -math.inf
+        self._votes.clear()
 
     def add(self, t: float, v_meas: list[float]) -> bool:
         """Remember one measurement; True when an estimate is due (call :meth:`update`)."""
@@ -90,15 +96,19 @@ class DelayEstimator:
     def update(self, cmd_t: np.ndarray, cmd_u: np.ndarray) -> DelayState:
         """One estimate from the measurement window and the commands (stamps, v_cmd applied)."""
         st = self.state
-        est = self._window_peak(cmd_t, cmd_u)
         period = _period(cmd_t) or st.period
-        if est is not None:
-            self._votes.append(est)
-        estimate, confidence = st.estimate, 0.0
-        if self._votes and period:
+        table = self._window_table(cmd_t, cmd_u, period)
+        estimate, confidence = st.estimate, st.confidence
+        if table is not None:
+            lags, score = table
+            if self._sum is None or self._sum.shape != score.shape or self._lags is None \
+                    or not np.allclose(self._lags, lags):
+                self._sum, self._lags = np.zeros_like(score), lags
+            self._sum = self._sum * math.exp(-EVERY / MEMORY) + score
+            self._votes.append(float(lags[np.unravel_index(np.argmin(score), score.shape)[1]]))
+            estimate = _refined_min(lags, self._sum)
             votes = np.array(self._votes)
-            estimate = float(np.median(votes))
-            confidence = float(np.sum(np.abs(votes - estimate) <= period + 1e-9)) / VOTES
+            confidence = float(np.sum(np.abs(votes - estimate) <= AGREE_PERIODS * period + 1e-9)) / VOTES
         self.state = DelayState(estimate, confidence, period, st.windows + 1)
         if self.auto and estimate is not None and period and confidence >= CONFIDENT:
             step = MAX_STEP * period
@@ -106,51 +116,71 @@ class DelayEstimator:
             self.tau = self.tau + max(-step, min(step, target - self.tau))
         return self.state
 
-    def _window_peak(self, cmd_t: np.ndarray, cmd_u: np.ndarray) -> float | None:
-        if len(self._t) < MIN_MEAS or len(cmd_t) < MIN_MEAS:
+    def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lags, unexplained variance per (time constant, lag)) of the current window, or None."""
+        if period is None or len(self._t) < MIN_MEAS or len(cmd_t) < MIN_MEAS:
             return None
         mt = np.fromiter(self._t, dtype=np.float64, count=len(self._t))
         keep = mt >= mt[-1] - WINDOW
         mt = mt[keep]
         mv = np.array(self._v, dtype=np.float64)[keep]
-        period = _period(cmd_t)
-        if period is None or len(mt) < MIN_MEAS:
-            return None
         lags = np.arange(max(self.lo, MIN_LAG_PERIODS * period), self.hi + 0.5 * period, period)
-        if len(lags) < 3:
+        if len(lags) < 3 or len(mt) < MIN_MEAS:
             return None
-        # nearest command to each (measurement stamp - lag); only measurements with one close by
+        # nearest command to each (measurement stamp - lag); only measurements with one close by,
+        # and only once the low-pass has seen enough commands before them
         target = mt[None, :] - lags[:, None]
         j = np.clip(np.searchsorted(cmd_t, target), 1, len(cmd_t) - 1)
-        left = cmd_t[j - 1]
-        j = np.where(target - left < cmd_t[j] - target, j - 1, j)
+        j = np.where(target - cmd_t[j - 1] < cmd_t[j] - target, j - 1, j)
         ok = np.all(np.abs(cmd_t[j] - target) <= 0.5 * period + 1e-9, axis=0)
-        ok = ok[1:] & ok[:-1] & (np.diff(mt) <= 1.5 * period)  # consecutive pairs only
+        ok &= (mt - lags[-1]) >= cmd_t[0] + 8 * max(LAG_PERIODS) * period
         if ok.sum() < MIN_MEAS:
             return None
-        du = np.diff(cmd_u[j], axis=1)[:, ok]  # (lags, pairs, axes)
-        dv = np.diff(mv, axis=0)[ok]  # (pairs, axes)
-        du = du - du.mean(axis=1, keepdims=True)
-        dv = dv - dv.mean(axis=0)
-        su = np.sqrt(np.mean(du * du, axis=(0, 1)))  # per axis, over every lag
-        sv = np.sqrt(np.mean(dv * dv, axis=0))
-        axes = (su > 1e-9) & (sv > 1e-9)
+        j = j[:, ok]
+        v = mv[ok]
+        v = v - v.mean(axis=0)
+        vv = np.sum(v * v, axis=0)
+        axes = vv > 1e-12
         if not axes.any():
-            return None  # standing still: nothing to line up
-        zu = du[:, :, axes] / su[axes]
-        zv = dv[:, axes] / sv[axes]
-        n = zv.size
-        r = np.einsum("lpa,pa->l", zu, zv) / np.sqrt(np.einsum("lpa,lpa->l", zu, zu) * float(np.sum(zv * zv)))
-        k = int(np.argmax(r))
-        if r[k] * math.sqrt(n) < Z_MIN:
             return None
-        offset = 0.0
-        if 0 < k < len(r) - 1:
-            a, b, c = r[k - 1], r[k], r[k + 1]
-            den = a - 2 * b + c
-            if den < 0:
-                offset = 0.5 * (a - c) / den
-        return float(lags[k] + offset * period)
+        v, vv = v[:, axes], vv[axes]
+        u = cmd_u[:, axes]
+        score = np.empty((len(LAG_PERIODS), len(lags)))
+        for row, k in enumerate(LAG_PERIODS):
+            y = _low_pass(u, k)[j]  # (lags, measurements, axes)
+            y = y - y.mean(axis=1, keepdims=True)
+            yy = np.einsum("lma,lma->la", y, y)
+            yv = np.einsum("lma,ma->la", y, v)
+            rho2 = np.where(yy > 1e-12, yv * yv / np.maximum(yy, 1e-300) / vv, 0.0)
+            score[row] = np.sum(1.0 - rho2, axis=1)
+        return lags, score
+
+
+def _low_pass(u: np.ndarray, periods: int) -> np.ndarray:
+    """First-order lag of time constant ``periods`` command periods, per column (causal FIR)."""
+    if periods == 0:
+        return u
+    a = math.exp(-1.0 / periods)
+    n = 8 * periods  # a^n < 4e-4: the kernel is cut there
+    kernel = (1.0 - a) * a ** np.arange(n)
+    kernel /= kernel.sum()
+    out = np.empty_like(u)
+    for c in range(u.shape[1]):
+        out[:, c] = np.convolve(u[:, c], kernel)[: len(u)]
+    return out
+
+
+def _refined_min(lags: np.ndarray, table: np.ndarray) -> float:
+    """The lag of the table's minimum, refined between grid points by a parabola."""
+    row, k = np.unravel_index(np.argmin(table), table.shape)
+    r = table[row]
+    if 0 < k < len(r) - 1:
+        a, b, c = r[k - 1], r[k], r[k + 1]
+        den = a - 2 * b + c
+        if den > 0:
+            return float(lags[k] + 0.5 * (a - c) / den * (lags[1] - lags[0]))
+    return float(lags[k])
 
 
 def _period(t: np.ndarray) -> float | None:
