@@ -3,6 +3,8 @@
 A measurement stamped t_meas (sender's clock) answers the command issued at about t_meas − τ.
 The history keeps the most recent commands of one robot; ``match`` returns the command whose
 stamp is nearest to t_meas − τ, if it lies within ``tolerance``. Pure: no clock of its own.
+The rules built on it (seq, duplicates, early observes, clock steps) are service/pairer.py's and
+are written down in docs/wire.md, "Pairing rules".
 """
 from __future__ import annotations
 
