@@ -23,6 +23,7 @@ HOLD = 0.1  # s: an observe at most this far ahead of the newest command is held
 HOLD_MAX = 32  # observes held per robot
 SEQ_AHEAD = 64  # an unknown seq at most this far past the newest one is early, not wrong
 FALLBACK_WAIT = 64  # commands a fallback notice waits for its (late) command
+_IMPLAUSIBLE = frozenset(("ahead", "seq_t_mismatch", "seq_unknown"))
 TAU_WARN_PERIODS = 1.5  # the estimate and the configured τ this many command periods apart: an event
 
 
@@ -152,9 +153,9 @@ class Pairer:
             self._new_epoch(None)
             self._obs_t = t
             return []
-        if last is None or t > last:
-            self._obs_t = t
         verdict = self._try(obs)
+        if (last is None or t > last) and (type(verdict) is Pair or verdict not in _IMPLAUSIBLE):
+            self._obs_t = t  # a stamp no command can explain must not make the next ones look like a step
         if type(verdict) is Pair:
             out = [verdict]
         elif verdict == "early":

@@ -1,0 +1,213 @@
+"""The pairing rules of docs/wire.md, one by one, on service.pairer.Pairer (pure, no Zenoh), and the
+delay estimator of service.delay on a plant whose delay is known."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ffcomp.service.config import parse_fleet
+from ffcomp.service.delay import DelayEstimator
+from ffcomp.service.errors import ConfigError
+from ffcomp.service.pairer import CLOCK_STEP, HOLD_MAX, Pairer
+
+DT = 0.01
+TAU = 0.1
+TOL = 0.004
+
+
+def _pairer(**kw) -> Pairer:
+    return Pairer(tau=TAU, tolerance=TOL, capacity=512, n_axes=3, **kw)
+
+
+def _state(j: int) -> np.ndarray:
+    return np.array([j / 100, 0.0, 0.5, 0.0, 0.0, 0.0])
+
+
+def _commands(p: Pairer, n: int, t0: float = 50.0, seq0: int = 0, dv: float = 0.2) -> list:
+    out = []
+    for j in range(n):
+        out += p.command(t0 + j * DT, seq0 + j, _state(seq0 + j), (dv, dv, dv))
+    return out
+
+
+def _obs(t: float, seq: int | None = None, **kw) -> dict:
+    m = {"v": 1, "t": t, "v_meas": [0.0, 0.0, 0.0], **kw}
+    if seq is not None:
+        m["seq"] = seq
+    return m
+
+
+def test_pairs_by_time_with_the_tau_and_the_tolerance() -> None:
+    p = _pairer()
+    _commands(p, 20)
+    (pair,) = p.observe(_obs(50.0 + 5 * DT + TAU + 0.003))
+    assert pair.cmd.seq == 5 and pair.delta_v == (0.2, 0.2, 0.2)
+    assert p.observe(_obs(50.0 + 6 * DT + TAU + 0.005)) == []  # 5 ms from both neighbours: none
+    assert p.counts.no_command == 1 and p.unpaired == 1
+
+
+def test_a_command_is_learned_once() -> None:
+    """Three identical observes of seq 1 are one sample (today: paired 3)."""
+    p = _pairer()
+    _commands(p, 5)
+    got = [p.observe(_obs(50.0 + DT + TAU, seq=1)) for _ in range(3)]
+    assert [len(g) for g in got] == [1, 0, 0]
+    assert p.counts.duplicates == 2 and p.unpaired == 2
+    assert p.observe(_obs(50.0 + DT + TAU)) == []  # by time, the same command: still once
+    assert p.counts.duplicates == 3
+
+
+def test_seq_wins_but_t_must_be_plausible() -> None:
+    p = _pairer()
+    _commands(p, 20)
+    (pair,) = p.observe(_obs(50.0 + 9 * DT + TAU, seq=3))  # by time this would be command 9
+    assert pair.cmd.seq == 3
+    assert p.observe(_obs(50.0 + 4 * DT + 998.0, seq=4)) == []  # 998 s off: refused, not learned
+    assert p.observe(_obs(50.0 + 5 * DT - 0.05, seq=5)) == []  # before its own command
+    assert p.counts.seq_t_mismatch == 2
+    assert p.observe(_obs(50.0 + 6 * DT + TAU + 0.249, seq=6)) != []  # just inside τ + 0.25 s: accepted
+
+
+def test_an_early_observe_is_held_until_its_command_arrives() -> None:
+    p = _pairer()
+    _commands(p, 10)
+    assert p.observe(_obs(50.0 + 12 * DT + TAU, seq=12)) == []  # seq 12 not issued yet
+    assert p.observe(_obs(50.0 + 11 * DT + TAU)) == []  # by time: 20 ms ahead of the newest command
+    assert p.held == 2 and p.counts.early_held == 2 and p.unpaired == 0
+    released = _commands(p, 3, seq0=10, t0=50.0 + 10 * DT)
+    assert sorted(pair.cmd.seq for pair in released) == [11, 12]
+    assert p.held == 0 and p.counts.early_paired == 2
+    # far ahead: refused at once, not held
+    assert p.observe(_obs(50.0 + 60 * DT + TAU)) == [] and p.counts.ahead == 1
+    assert p.observe(_obs(50.0 + 60 * DT + TAU, seq=500)) == [] and p.counts.seq_unknown == 1
+
+
+def test_held_observes_are_bounded_and_expire() -> None:
+    p = _pairer()
+    _commands(p, 5)
+    for k in range(HOLD_MAX + 3):
+        p.observe(_obs(50.0 + 4 * DT + TAU + 0.02 + k * 1e-4))
+    assert p.held == HOLD_MAX and p.counts.early_expired == 3
+    _commands(p, 30, seq0=5, t0=50.0 + 5 * DT + 0.05)  # commands jump past them: they can never pair
+    assert p.held == 0 and p.counts.early_expired == HOLD_MAX + 3
+    assert p.unpaired == HOLD_MAX + 3
+
+
+def test_fallback_notices_set_the_applied_delta_v_to_zero() -> None:
+    p = _pairer()
+    _commands(p, 10)
+    p.observe(_obs(50.0 + 0.5, fallbacks=[3, 12]))  # 12 has not reached the server yet
+    _commands(p, 5, seq0=10, t0=50.0 + 10 * DT)
+    (a,) = p.observe(_obs(50.0 + 3 * DT + TAU))
+    (b,) = p.observe(_obs(50.0 + 4 * DT + TAU))
+    (c,) = p.observe(_obs(50.0 + 12 * DT + TAU))
+    assert a.cmd.seq == 3 and a.delta_v == (0.0, 0.0, 0.0)
+    assert b.cmd.seq == 4 and b.delta_v == (0.2, 0.2, 0.2)
+    assert c.cmd.seq == 12 and c.delta_v == (0.0, 0.0, 0.0)
+    assert p.counts.fallbacks == 2
+
+
+@pytest.mark.parametrize("step", [1.0, -1.0])
+def test_a_clock_step_learns_nothing_across_it_and_pairing_resumes(step: float) -> None:
+    """A 100 Hz stream (predict, then the measurement of the command τ earlier) whose clock steps
+    at tick 200. Every learned pair must be one command and its own measurement, by true time."""
+    p = _pairer()
+    k_step, n = 200, 500
+    true_of_cmd: dict[int, float] = {}
+    learned = []
+    lag = int(round(TAU / DT))
+    for k in range(n):
+        t_true = 10.0 + k * DT
+        off = step if k >= k_step else 0.0
+        true_of_cmd[k] = t_true
+        learned += p.command(t_true + off, k, _state(k), (0.1, 0.1, 0.1))
+        if k >= lag:
+            # the measurement of command k - lag, stamped when it is taken (now), by the clock of now
+            learned += [(pair, t_true) for pair in p.observe(_obs(t_true + off))]
+    pairs = [(x if isinstance(x, tuple) else (x, None)) for x in learned]
+    assert all(t is not None for _, t in pairs)
+    across = [pr for pr, t_meas in pairs if true_of_cmd[pr.cmd.seq] < 10.0 + k_step * DT <= t_meas]
+    wrong = [pr for pr, t_meas in pairs if not math.isclose(t_meas - true_of_cmd[pr.cmd.seq], TAU, abs_tol=1e-6)]
+    assert across == [] and wrong == []
+    assert len(pairs) >= n - lag - 2 * lag - 2  # only the step's window is lost
+    assert max(pr.cmd.seq for pr, _ in pairs) == n - 1 - lag  # pairing resumed
+    if step < 0:
+        assert p.counts.clock_steps >= 1 and p.counts.clock_skipped >= 1
+    else:
+        assert p.counts.clock_gaps == 1 and p.counts.clock_skipped == lag
+
+
+def test_small_reordering_is_not_a_clock_step() -> None:
+    p = _pairer()
+    _commands(p, 30)
+    p.command(50.0 + 5 * DT + 0.001, 999, _state(0), (0.0, 0.0, 0.0))  # late, out of order
+    assert p.counts.clock_steps == 0 and len(p.history) == 31
+    p.observe(_obs(50.0 + 29 * DT + TAU))
+    p.observe(_obs(50.0 + 29 * DT + TAU - CLOCK_STEP / 2))  # an older measurement, not a step
+    assert p.counts.clock_steps == 0
+
+
+# --------------------------------------------------------------------------- the delay
+def _plant_run(est: DelayEstimator, delay: float, seconds: float, seed: int = 0, time_constant: float = 0.025,
+               noise: float = 0.02) -> list[float]:
+    """Commands: random steps every 0.3 s (a robot driving); velocity: dead time + first-order lag;
+    measurements with noise, stamped by the sender's clock. Feeds ``est``; returns its τ in use."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds / DT)
+    u = np.repeat(rng.uniform(-1, 1, (n // 30 + 1, 3)), 30, axis=0)[:n]
+    u = u + 0.02 * rng.standard_normal(u.shape)
+    a = math.exp(-DT / time_constant)
+    v = np.zeros(3)
+    d = int(round(delay / DT))
+    times = 100.0 + DT * np.arange(n)
+    taus = []
+    for k in range(d, n):
+        v = a * v + (1 - a) * u[k - d]
+        if est.add(times[k], (v + noise * rng.standard_normal(3)).tolist()):
+            i = k + 1
+            est.update(times[:i], u[:i])
+        taus.append(est.tau)
+    return taus
+
+
+@pytest.mark.parametrize("delay", [0.07, 0.13])
+def test_the_delay_estimate_finds_the_dead_time(delay: float) -> None:
+    est = DelayEstimator(TAU, 3, auto=False)
+    _plant_run(est, delay, 20.0)
+    st = est.state
+    assert st.estimate is not None and abs(st.estimate - delay) <= DT, st
+    assert st.confidence >= 0.8 and st.period == pytest.approx(DT)
+    assert est.tau == TAU  # not auto: the configured τ stays in use
+
+
+def test_auto_follows_the_estimate_smoothly_and_within_bounds() -> None:
+    est = DelayEstimator(TAU, 3, auto=True)
+    taus = _plant_run(est, 0.13, 30.0)
+    steps = np.abs(np.diff(taus))
+    assert steps.max() <= 0.5 * DT + 1e-12  # at most half a period per estimate
+    assert abs(taus[-1] - 0.13) <= DT
+    far = DelayEstimator(TAU, 3, auto=True)
+    _plant_run(far, 0.35, 30.0)
+    assert far.tau <= far.hi + 1e-12 and far.hi == pytest.approx(0.2)  # bounded: max(2τ, τ + 0.1 s)
+
+
+def test_no_estimate_while_standing_still() -> None:
+    est = DelayEstimator(TAU, 3, auto=True)
+    t = 100.0 + DT * np.arange(2000)
+    for k in range(2000):
+        if est.add(t[k], [0.0, 0.0, 0.0]):
+            est.update(t[: k + 1], np.zeros((k + 1, 3)))
+    assert est.state.estimate is None and est.tau == TAU
+
+
+# --------------------------------------------------------------------------- config
+def test_tau_auto_in_the_fleet_file() -> None:
+    fleet = parse_fleet('[classes.a]\npreset = "ssl_omni"\ntau = "auto"\n[classes.b]\npreset = "ssl_omni"\n'
+                        '[robots]\ndefault = "a"\n')
+    a, b = fleet.classes["a"], fleet.classes["b"]
+    assert a.tau_auto and a.tau == 0.1 and a.config_dict()["tau_auto"] is True
+    assert not b.tau_auto and b.config_dict()["tau_auto"] is False
+    with pytest.raises(ConfigError, match="classes.c.tau"):
+        parse_fleet('[classes.c]\npreset = "ssl_omni"\ntau = "sometimes"\n')
