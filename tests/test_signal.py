@@ -1,0 +1,155 @@
+"""The learning signal end to end (docs/wire.md): a real client against a real in-process server
+over Zenoh whose predict replies are dropped 30 % of the time. The client reports its fallbacks and
+the server labels those commands with the Δv the robot really got, so the model converges to the
+one learned without timeouts; a client of the old contract (no fallback notices) does not. The
+recorded log replays to the live model bit for bit. Plus `ffcomp experiment signal --quick`."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from conftest import free_port
+from ffcomp.clients.client import CompensationClient
+from ffcomp.schemas import codec, keys
+from ffcomp.schemas.zconf import client_config
+from ffcomp.service import replay as replay_mod
+from ffcomp.service.config import parse_fleet
+from ffcomp.service.recording.persistence import Persistence, PersistenceOptions
+from ffcomp.service.server import Server
+from test_recorder_support import state_bytes
+
+FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"
+GAIN = np.array([0.95, 0.97, 0.96])  # the plant: v = GAIN * v_cmd + OFFSET, 100 ms later
+OFFSET = np.array([0.15, -0.1, 0.3])
+DELAY = 10  # ticks of 10 ms (the class's tau)
+STEPS = 700
+
+
+class _Unanswered:
+    """A query whose reply is dropped: the server does everything else as usual."""
+
+    def __init__(self, query: Any) -> None:
+        self._q = query
+        self.key_expr, self.payload = query.key_expr, query.payload
+
+    def reply(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def reply_err(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+
+class DroppingServer(Server):
+    """Answers a predict only when ``answer(seq)``; every predict is remembered and recorded."""
+
+    def __init__(self, *args: Any, answer: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.answer = answer
+
+    def _on_predict(self, query: Any) -> None:
+        try:
+            seq = codec.decode_predict_request(query.payload.to_bytes())["seq"]
+        except Exception:
+            seq = None
+        super()._on_predict(query if seq is None or self.answer(seq) else _Unanswered(query))
+
+
+def _v_des(k: int) -> list[float]:
+    return [0.6 * np.sin(0.011 * k), 0.5 * np.cos(0.017 * k), 1.0 * np.sin(0.007 * k + 1.0)]
+
+
+def _run(tmp: Path, robot: str, drop_p: float, report: bool) -> tuple[np.ndarray, dict, Path]:
+    """Drive STEPS ticks (sender's clock 10 ms apart, not real time); the learned Δv on probe
+    states, the robot's info, and the log directory."""
+    rng = np.random.default_rng(7)
+    drop = set(np.nonzero(rng.random(STEPS + 100) < drop_p)[0].tolist())
+    port = free_port()
+    fleet = parse_fleet(FLEET.read_text())
+    persist = Persistence(PersistenceOptions(log_dir=tmp / "logs", snapshot_dir=None, flush_interval=0.02,
+                                             restore=False), server_id="sig-test")
+    server = DroppingServer(fleet, client_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"]), server_id="sig-test",
+                            recorder=persist.open_recorder(), answer=lambda seq: seq not in drop)
+    persist.attach(server)
+    server.start()
+    try:
+        with CompensationClient(f"tcp/127.0.0.1:{port}", timeout=0.2, backoff_after=0) as client:
+            assert client.wait_for_server(10.0)
+            bot = client.robot(robot)
+            raw_put = client.session.declare_publisher(keys.observe_key(robot))
+            sent: list[np.ndarray] = []
+            fallbacks = 0
+            for k in range(STEPS):
+                t = 10.0 + 0.01 * k
+                r = bot.predict(_v_des(k), a_des=[0.0, 0.0, 0.0], t=t)
+                fallbacks += r.fallback
+                sent.append(r.v_cmd)
+                if k >= DELAY:
+                    v_meas = GAIN * sent[k - DELAY] + OFFSET
+                    if report:
+                        bot.observe(v_meas, t=t)
+                    else:  # a client of the old contract: its observes carry no fallback notices
+                        raw_put.put(codec.encode_observe(t, v_meas))
+            assert fallbacks == len(drop & set(range(STEPS)))
+            deadline = time.monotonic() + 20.0
+            while True:
+                info = bot.info()
+                c = info["counters"]
+                if c["paired"] + c["unpaired"] >= STEPS - DELAY or time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
+            raw_put.undeclare()
+            slot = server.fleet.get(robot)
+            server.worker.control(slot, "publish")
+            comp = slot.published.comp
+            probe = [comp.predict(_v_des(k), [0.0, 0.0, 0.0]).delta_v for k in range(0, 3000, 7)]
+            return np.array(probe), {**info, "n": slot.published.n}, tmp / "logs"
+    finally:
+        server.stop()
+
+
+def test_timeouts_converge_to_the_compensation_without_them(tmp_path: Path) -> None:
+    clean, info0, _ = _run(tmp_path / "a", "conv-sig-a", 0.0, True)
+    new, info1, logs = _run(tmp_path / "b", "conv-sig-b", 0.3, True)
+    old, info2, _ = _run(tmp_path / "c", "conv-sig-c", 0.3, False)
+    assert info0["pairing"]["fallbacks"] == 0
+    assert info1["pairing"]["fallbacks"] > 0.2 * STEPS and info2["pairing"]["fallbacks"] == 0
+
+    def rel(x: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((x - clean) ** 2)) / np.sqrt(np.mean(clean ** 2)))
+
+    print(f"relative RMSE of the learned Δv vs no timeouts: reported {rel(new):.4f}, old client {rel(old):.4f}")
+    assert rel(new) <= 0.05, rel(new)
+    assert rel(old) > 0.2, rel(old)  # today's labels: the fallbacks are learned as compensated
+
+    # the recorded samples carry the applied Δv: replay rebuilds the live model bit for bit
+    res = replay_mod.replay([logs])
+    rb = res.robots["conv-sig-b"]
+    assert rb.exact and rb.applied == info1["n"] > 0.9 * (STEPS - DELAY)
+    probe = np.array([rb.comp.predict(_v_des(k), [0.0, 0.0, 0.0]).delta_v for k in range(0, 3000, 7)])
+    assert np.array_equal(probe, new)
+
+
+def test_experiment_signal_quick(tmp_path: Path) -> None:
+    from ffcomp.sim.experiments import cli, signal
+
+    assert cli.main(["signal", "--quick", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "signal.json").read_text())
+    assert set(res) >= {"timeouts", "delay", "clock", "targets", "plan"}
+    assert set(res["timeouts"]["runs"]) == {"no_timeouts", "reported", "old_client", "reported_bursts",
+                                            "old_client_bursts"}
+    assert set(res["delay"]) == {"130ms", "70ms"} and set(res["clock"]["runs"]) == {"no_step", "+1s", "-1s"}
+    assert res["timeouts"]["runs"]["reported"]["fallbacks"] > 0
+    # the verdicts are computed from the runs: recomputing them gives the same, changing a run changes them
+    assert signal.targets(res) == res["targets"]
+    for v in res["targets"].values():
+        assert set(v) == {"value", "limit", "met"} and isinstance(v["met"], bool)
+    res["clock"]["runs"]["-1s"]["learned_across_step"] = 5
+    assert signal.targets(res)["clock_-1s_no_sample_across"]["met"] is False
+    res["timeouts"]["rel_reported"] = 0.0
+    assert signal.targets(res)["timeouts_within_5pct"]["met"] is True
+    assert (tmp_path / "signal.md").read_text().startswith("## Learning signal")
