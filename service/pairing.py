@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bisect
 from collections import deque
+from itertools import islice
 from dataclasses import dataclass
 from typing import Any
 
@@ -147,17 +148,13 @@ class CommandHistory:
     def recent(self, since: float, n_axes: int) -> tuple[np.ndarray, np.ndarray]:
         """(stamps, v_cmd = v_des + Δv applied) of the commands stamped >= since, oldest first."""
         times = self._times
-        k = len(times) - bisect.bisect_left(times, since)
-        if k <= 0:
-            return np.zeros(0), np.zeros((0, n_axes))
         n = len(times)
-        ts = np.fromiter((times[i] for i in range(n - k, n)), dtype=np.float64, count=k)
-        states = self._states
-        dvs = self._dvs
-        u = np.empty((k, n_axes))
-        for row, i in enumerate(range(n - k, n)):
-            u[row] = states[i][:n_axes]
-            u[row] += dvs[i]
+        start = bisect.bisect_left(times, since)
+        if start >= n:
+            return np.zeros(0), np.zeros((0, n_axes))
+        ts = np.array(list(islice(times, start, n)), dtype=np.float64)
+        u = np.array([s[:n_axes] for s in islice(self._states, start, n)], dtype=np.float64)
+        u += np.array(list(islice(self._dvs, start, n)), dtype=np.float64)
         return ts, u
 
     def clear(self) -> None:
