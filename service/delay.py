@@ -30,11 +30,13 @@ from dataclasses import dataclass
 import numpy as np
 
 WINDOW = 6.0  # s of measurements per estimate
-EVERY = 1.0  # s of measurement stamps between estimates
+EVERY = 2.0  # s of measurement stamps between estimates
+MAX_FIT = 600  # measurements per window fitted at most (evenly thinned beyond 100 Hz): bounds the cost
 VOTES = 5  # windows whose agreement makes the confidence
 CONFIDENT = 0.8  # share of agreeing windows before "auto" moves
-MAX_STEP = 0.5  # command periods "auto" may move per window
+MAX_STEP = 1.0  # command periods "auto" may move per window
 MIN_MEAS = 100  # measurements in a window before it is used
+MIN_FIT = 50  # of them usable (a command next to each lag) after thinning
 MIN_LAG_PERIODS = 3  # shorter lags are not considered: see the module doc
 LAG_PERIODS = (0, 1, 2, 3, 5, 8)  # first-order time constants tried, in command periods
 MEMORY = 30.0  # s: windows this old weigh 1/e in the estimate
@@ -57,7 +59,7 @@ class DelayEstimator:
     """One robot's τ estimate; ``add`` each measurement, ``update`` when it says so."""
 
     def __init__(self, tau: float, n_axes: int, *, auto: bool = False, lo: float = 0.0,
-                 hi: float | None = None, capacity: int = 4096) -> None:
+                 hi: float | None = None, capacity: int = 2048) -> None:
         self.configured = float(tau)
         self.auto = bool(auto)
         self.n_axes = n_axes
@@ -65,8 +67,13 @@ class DelayEstimator:
         self.hi = float(hi) if hi is not None else max(2.0 * tau, tau + 0.1)
         self.tau = float(tau)
         """the τ pairing uses: the configured one, or with auto the estimate once confident"""
-        self._t: deque[float] = deque(maxlen=capacity)
-        self._v: deque[list[float]] = deque(maxlen=capacity)
+        # the measurements, in a ring of plain arrays: kept Python lists would be thousands of
+        # objects per robot for the cyclic garbage collector to walk (service/pairing.py)
+        self._tbuf = np.zeros(capacity)
+        self._vbuf = np.zeros((capacity, n_axes))
+        self._n = 0  # measurements held (<= capacity)
+        self._end = 0  # ring index of the next write
+        self._last_t = -math.inf
         self._votes: deque[float] = deque(maxlen=VOTES)
         self._sum: np.ndarray | None = None  # score tables summed with forgetting
         self._lags: np.ndarray | None = None
@@ -75,17 +82,23 @@ class DelayEstimator:
 
     def reset(self) -> None:
         """Forget the measurements (a clock step: old stamps no longer compare); keep τ in use."""
-        self._t.clear()
-        self._v.clear()
+        self._n = self._end = 0
+        self._last_t = -math.inf
         self._next = -math.inf
         self._votes.clear()
 
     def add(self, t: float, v_meas: list[float]) -> bool:
         """Remember one measurement; True when an estimate is due (call :meth:`update`)."""
-        if self._t and t < self._t[-1]:
+        if t < self._last_t:
             return False  # out of order: the window stays sorted
-        self._t.append(t)
-        self._v.append(v_meas)
+        self._last_t = t
+        i = self._end
+        self._tbuf[i] = t
+        self._vbuf[i] = v_meas
+        cap = len(self._tbuf)
+        self._end = (i + 1) % cap
+        if self._n < cap:
+            self._n += 1
         if self._next == -math.inf:
             self._next = t + EVERY
         if t >= self._next:
@@ -119,12 +132,14 @@ class DelayEstimator:
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None
                       ) -> tuple[np.ndarray, np.ndarray] | None:
         """(lags, unexplained variance per (time constant, lag)) of the current window, or None."""
-        if period is None or len(self._t) < MIN_MEAS or len(cmd_t) < MIN_MEAS:
+        if period is None or self._n < MIN_MEAS or len(cmd_t) < MIN_MEAS:
             return None
-        mt = np.fromiter(self._t, dtype=np.float64, count=len(self._t))
-        keep = mt >= mt[-1] - WINDOW
-        mt = mt[keep]
-        mv = np.array(self._v, dtype=np.float64)[keep]
+        order = (np.arange(self._end - self._n, self._end)) % len(self._tbuf)  # oldest first
+        mt = self._tbuf[order]
+        order = order[mt >= mt[-1] - WINDOW]
+        order = order[:: max(1, -(-len(order) // MAX_FIT))]
+        mt = self._tbuf[order]
+        mv = self._vbuf[order]
         lags = np.arange(max(self.lo, MIN_LAG_PERIODS * period), self.hi + 0.5 * period, period)
         if len(lags) < 3 or len(mt) < MIN_MEAS:
             return None
@@ -135,10 +150,10 @@ class DelayEstimator:
         j = np.where(target - cmd_t[j - 1] < cmd_t[j] - target, j - 1, j)
         ok = np.all(np.abs(cmd_t[j] - target) <= 0.5 * period + 1e-9, axis=0)
         ok &= (mt - lags[-1]) >= cmd_t[0] + 8 * max(LAG_PERIODS) * period
-        if ok.sum() < MIN_MEAS:
-            return None
         j = j[:, ok]
         v = mv[ok]
+        if len(v) < MIN_FIT:
+            return None
         v = v - v.mean(axis=0)
         vv = np.sum(v * v, axis=0)
         axes = vv > 1e-12

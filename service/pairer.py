@@ -9,7 +9,6 @@ estimator. Pure: no clock of its own, no I/O.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -27,13 +26,9 @@ _IMPLAUSIBLE = frozenset(("ahead", "seq_t_mismatch", "seq_unknown"))
 TAU_WARN_PERIODS = 1.5  # the estimate and the configured τ this many command periods apart: an event
 
 
-@dataclass(frozen=True, slots=True)
-class Pair:
-    """One learning sample: the command, the Δv applied with it, the measurement."""
-
-    cmd: Command
-    delta_v: Any
-    obs: dict[str, Any]
+Released = tuple[tuple[Command, dict[str, Any]], ...]
+"""held observes that a new command paired: (the command, its measurement) each"""
+_NOTHING: Released = ()  # shared: the usual answer allocates nothing (the worker runs this per message)
 
 
 class PairingCounts:
@@ -84,7 +79,7 @@ class Pairer:
         self.delay.reset()
 
     # ------------------------------------------------------------------ commands
-    def command(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> list[Pair]:
+    def command(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> Released:
         """Remember a command (what predict answered); the held observes it releases."""
         hist = self.history
         newest = hist.newest_t
@@ -105,7 +100,7 @@ class Pairer:
                 self.counts.fallbacks += 1
             self._age_fallbacks()
         hist.add_values(t, seq, state, delta_v)
-        return self._release() if self._held else []
+        return self._release() if self._held else _NOTHING
 
     def _new_epoch(self, t: float | None) -> None:
         for _ in range(len(self._held)):  # they wait for commands of the old clock
@@ -136,8 +131,9 @@ class Pairer:
                 self._fallback_wait[s] = FALLBACK_WAIT
 
     # ------------------------------------------------------------------ observes
-    def observe(self, obs: dict[str, Any]) -> list[Pair]:
-        """Pair one measurement (after applying its fallback notices); [] or [Pair]."""
+    def observe(self, obs: dict[str, Any]) -> Command | None:
+        """The command this measurement labels (its delta_v: the one applied), after applying the
+        observe's fallback notices; None when there is none (yet: it may be held)."""
         fb = obs.get("fallbacks")
         if fb:
             self.mark_fallbacks(fb)
@@ -152,22 +148,21 @@ class Pairer:
                                 {"from": last, "to": t, "side": "observe"}))
             self._new_epoch(None)
             self._obs_t = t
-            return []
+            return None
         verdict = self._try(obs)
-        if (last is None or t > last) and (type(verdict) is Pair or verdict not in _IMPLAUSIBLE):
+        if (last is None or t > last) and (type(verdict) is Command or verdict not in _IMPLAUSIBLE):
             self._obs_t = t  # a stamp no command can explain must not make the next ones look like a step
-        if type(verdict) is Pair:
-            out = [verdict]
+        out: Command | None = None
+        if type(verdict) is Command:
+            out = verdict
         elif verdict == "early":
             self.counts.early_held += 1
             self._held.append(obs)
             if len(self._held) > HOLD_MAX:
                 self._held.popleft()
                 self._give_up("early_expired")
-            out = []
         else:
             self._give_up(verdict)
-            out = []
         if self.delay.add(t, obs["v_meas"]):
             ts, u = self.history.recent(t - 8.0, self.n_axes)
             self._check_tau(self.delay.update(ts, u))
@@ -192,23 +187,23 @@ class Pairer:
         setattr(self.counts, reason, getattr(self.counts, reason) + 1)
         self.unpaired += 1
 
-    def _release(self) -> list[Pair]:
-        out: list[Pair] = []
+    def _release(self) -> Released:
+        out: list[tuple[Command, dict[str, Any]]] = []
         keep: deque[dict[str, Any]] = deque()
         for obs in self._held:
             v = self._try(obs)
-            if type(v) is Pair:
+            if type(v) is Command:
                 self.counts.early_paired += 1
-                out.append(v)
+                out.append((v, obs))
             elif v == "early":
                 keep.append(obs)
             else:
                 self._give_up("early_expired")
         self._held = keep
-        return out
+        return tuple(out)
 
-    def _try(self, obs: dict[str, Any]) -> Pair | str:
-        """A Pair, or the reason there is none ("early": wait for the command)."""
+    def _try(self, obs: dict[str, Any]) -> Command | str:
+        """The command, or the reason there is none ("early": wait for the command)."""
         hist = self.history
         t = obs["t"]
         tau = self.delay.tau
@@ -237,8 +232,7 @@ class Pairer:
         if hist.is_used(i):
             return "duplicates"
         hist.set_used(i)
-        cmd = hist.command(i)
-        return Pair(cmd, cmd.delta_v, obs)
+        return hist.command(i)
 
     def summary(self) -> dict[str, Any]:
         d = self.delay

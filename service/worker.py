@@ -27,7 +27,7 @@ import numpy as np
 
 from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.recording.records import sample_record_of
-from ffcomp.service.pairer import Pair
+from ffcomp.service.pairing import Command
 from ffcomp.service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
@@ -188,14 +188,15 @@ class LearningWorker:
                 break
             try:
                 if type(item) is tuple:
-                    pairs = slot.pairer.command(*item)  # may release observes that came early
+                    for cmd, obs in slot.pairer.command(*item):  # observes that came early, now paired
+                        self._learn(slot, cmd, obs)
+                        touched.add(slot)
                 else:
-                    pairs = slot.pairer.observe(item)
+                    cmd = slot.pairer.observe(item)
                     slot.counters.unpaired = slot.pairer.unpaired
-                for pair in pairs:
-                    self._learn(slot, pair)
-                if pairs:
-                    touched.add(slot)
+                    if cmd is not None:
+                        self._learn(slot, cmd, item)
+                        touched.add(slot)
                 if slot.pairer.events:
                     self._pairing_events(slot)
             except Exception as exc:  # a bug must not kill learning for every robot
@@ -218,11 +219,10 @@ class LearningWorker:
                 log.exception("recording %d samples failed", len(samples))
         return touched
 
-    def _learn(self, slot: RobotSlot, pair: Pair) -> None:
-        """Learn one pair (service/pairer.py); its Δv is the one the robot really received."""
-        cmd, obs = pair.cmd, pair.obs
+    def _learn(self, slot: RobotSlot, cmd: Command, obs: dict[str, Any]) -> None:
+        """Learn one pair (service/pairer.py); cmd.delta_v is the Δv the robot really received."""
         v_meas = np.array(obs["v_meas"], dtype=np.float64)
-        delta_v = pair.delta_v
+        delta_v = cmd.delta_v
         if type(delta_v) is tuple:  # predict pushes the Python floats it answered (see Server._predict)
             delta_v = np.array(delta_v, dtype=np.float64)
         res = slot.working.learn(cmd.state, delta_v, v_meas)

@@ -164,7 +164,7 @@ class LocalCompensation:
             self._predict.add(elapsed)
         self._seq += 1
         self._predicts += 1
-        self._learn(self.pairer.command(t, self._seq, pred.state, pred.delta_v))
+        self._learn(self.pairer.command(t, self._seq, pred.state, pred.delta_v))  # early observes released
         if self.fallback_p and self._fell_back():
             self._fallbacks += 1  # answered and remembered, but too late: the robot gets v_des
             self._not_applied.append(self._seq)
@@ -193,18 +193,20 @@ class LocalCompensation:
             obs["fallbacks"] = self._not_applied
         self._not_applied = []
         before, tau = self.pairer.unpaired, self.pairer.tau
-        self._learn(self.pairer.observe(obs))
+        cmd = self.pairer.observe(obs)
+        if cmd is not None:
+            self._learn(((cmd, obs),))
         self._unpaired += self.pairer.unpaired - before
         if self.pairer.tau != tau:
             self.tau_changes.append((self._predicts, self.pairer.tau))
 
-    def _learn(self, pairs: list) -> None:
-        for pair in pairs:
+    def _learn(self, pairs) -> None:
+        for cmd, obs in pairs:
             self._paired += 1
-            self.learned.append((pair.cmd.seq, pair.obs["i"]))
+            self.learned.append((cmd.seq, obs["i"]))
             t0 = time.perf_counter()
-            result = self.compensator.learn(pair.cmd.state, np.asarray(pair.delta_v, dtype=float),
-                                            np.asarray(pair.obs["v_meas"], dtype=float))
+            result = self.compensator.learn(cmd.state, np.asarray(cmd.delta_v, dtype=float),
+                                            np.asarray(obs["v_meas"], dtype=float))
             if result.learned:
                 self._update.add(time.perf_counter() - t0)
 

@@ -26,7 +26,7 @@ def _state(j: int) -> np.ndarray:
 
 
 def _commands(p: Pairer, n: int, t0: float = 50.0, seq0: int = 0, dv: float = 0.2) -> list:
-    out = []
+    out: list = []
     for j in range(n):
         out += p.command(t0 + j * DT, seq0 + j, _state(seq0 + j), (dv, dv, dv))
     return out
@@ -42,9 +42,9 @@ def _obs(t: float, seq: int | None = None, **kw) -> dict:
 def test_pairs_by_time_with_the_tau_and_the_tolerance() -> None:
     p = _pairer()
     _commands(p, 20)
-    (pair,) = p.observe(_obs(50.0 + 5 * DT + TAU + 0.003))
-    assert pair.cmd.seq == 5 and pair.delta_v == (0.2, 0.2, 0.2)
-    assert p.observe(_obs(50.0 + 6 * DT + TAU + 0.005)) == []  # 5 ms from both neighbours: none
+    cmd = p.observe(_obs(50.0 + 5 * DT + TAU + 0.003))
+    assert cmd.seq == 5 and cmd.delta_v == (0.2, 0.2, 0.2)
+    assert p.observe(_obs(50.0 + 6 * DT + TAU + 0.005)) is None  # 5 ms from both neighbours: none
     assert p.counts.no_command == 1 and p.unpaired == 1
 
 
@@ -53,35 +53,34 @@ def test_a_command_is_learned_once() -> None:
     p = _pairer()
     _commands(p, 5)
     got = [p.observe(_obs(50.0 + DT + TAU, seq=1)) for _ in range(3)]
-    assert [len(g) for g in got] == [1, 0, 0]
+    assert [g is not None for g in got] == [True, False, False]
     assert p.counts.duplicates == 2 and p.unpaired == 2
-    assert p.observe(_obs(50.0 + DT + TAU)) == []  # by time, the same command: still once
+    assert p.observe(_obs(50.0 + DT + TAU)) is None  # by time, the same command: still once
     assert p.counts.duplicates == 3
 
 
 def test_seq_wins_but_t_must_be_plausible() -> None:
     p = _pairer()
     _commands(p, 20)
-    (pair,) = p.observe(_obs(50.0 + 9 * DT + TAU, seq=3))  # by time this would be command 9
-    assert pair.cmd.seq == 3
-    assert p.observe(_obs(50.0 + 4 * DT + 998.0, seq=4)) == []  # 998 s off: refused, not learned
-    assert p.observe(_obs(50.0 + 5 * DT - 0.05, seq=5)) == []  # before its own command
+    assert p.observe(_obs(50.0 + 9 * DT + TAU, seq=3)).seq == 3  # by time this would be command 9
+    assert p.observe(_obs(50.0 + 4 * DT + 998.0, seq=4)) is None  # 998 s off: refused, not learned
+    assert p.observe(_obs(50.0 + 5 * DT - 0.05, seq=5)) is None  # before its own command
     assert p.counts.seq_t_mismatch == 2
-    assert p.observe(_obs(50.0 + 6 * DT + TAU + 0.249, seq=6)) != []  # just inside τ + 0.25 s: accepted
+    assert p.observe(_obs(50.0 + 6 * DT + TAU + 0.249, seq=6)) is not None  # just inside τ + 0.25 s: accepted
 
 
 def test_an_early_observe_is_held_until_its_command_arrives() -> None:
     p = _pairer()
     _commands(p, 10)
-    assert p.observe(_obs(50.0 + 12 * DT + TAU, seq=12)) == []  # seq 12 not issued yet
-    assert p.observe(_obs(50.0 + 11 * DT + TAU)) == []  # by time: 20 ms ahead of the newest command
+    assert p.observe(_obs(50.0 + 12 * DT + TAU, seq=12)) is None  # seq 12 not issued yet
+    assert p.observe(_obs(50.0 + 11 * DT + TAU)) is None  # by time: 20 ms ahead of the newest command
     assert p.held == 2 and p.counts.early_held == 2 and p.unpaired == 0
     released = _commands(p, 3, seq0=10, t0=50.0 + 10 * DT)
-    assert sorted(pair.cmd.seq for pair in released) == [11, 12]
+    assert sorted(cmd.seq for cmd, _obs in released) == [11, 12]
     assert p.held == 0 and p.counts.early_paired == 2
     # far ahead: refused at once, not held
-    assert p.observe(_obs(50.0 + 60 * DT + TAU)) == [] and p.counts.ahead == 1
-    assert p.observe(_obs(50.0 + 60 * DT + TAU, seq=500)) == [] and p.counts.seq_unknown == 1
+    assert p.observe(_obs(50.0 + 60 * DT + TAU)) is None and p.counts.ahead == 1
+    assert p.observe(_obs(50.0 + 60 * DT + TAU, seq=500)) is None and p.counts.seq_unknown == 1
 
 
 def test_held_observes_are_bounded_and_expire() -> None:
@@ -100,12 +99,12 @@ def test_fallback_notices_set_the_applied_delta_v_to_zero() -> None:
     _commands(p, 10)
     p.observe(_obs(50.0 + 0.5, fallbacks=[3, 12]))  # 12 has not reached the server yet
     _commands(p, 5, seq0=10, t0=50.0 + 10 * DT)
-    (a,) = p.observe(_obs(50.0 + 3 * DT + TAU))
-    (b,) = p.observe(_obs(50.0 + 4 * DT + TAU))
-    (c,) = p.observe(_obs(50.0 + 12 * DT + TAU))
-    assert a.cmd.seq == 3 and a.delta_v == (0.0, 0.0, 0.0)
-    assert b.cmd.seq == 4 and b.delta_v == (0.2, 0.2, 0.2)
-    assert c.cmd.seq == 12 and c.delta_v == (0.0, 0.0, 0.0)
+    a = p.observe(_obs(50.0 + 3 * DT + TAU))
+    b = p.observe(_obs(50.0 + 4 * DT + TAU))
+    c = p.observe(_obs(50.0 + 12 * DT + TAU))
+    assert a.seq == 3 and a.delta_v == (0.0, 0.0, 0.0)
+    assert b.seq == 4 and b.delta_v == (0.2, 0.2, 0.2)
+    assert c.seq == 12 and c.delta_v == (0.0, 0.0, 0.0)
     assert p.counts.fallbacks == 2
 
 
@@ -122,17 +121,17 @@ def test_a_clock_step_learns_nothing_across_it_and_pairing_resumes(step: float) 
         t_true = 10.0 + k * DT
         off = step if k >= k_step else 0.0
         true_of_cmd[k] = t_true
-        learned += p.command(t_true + off, k, _state(k), (0.1, 0.1, 0.1))
+        assert p.command(t_true + off, k, _state(k), (0.1, 0.1, 0.1)) == ()  # nothing is held here
         if k >= lag:
             # the measurement of command k - lag, stamped when it is taken (now), by the clock of now
-            learned += [(pair, t_true) for pair in p.observe(_obs(t_true + off))]
-    pairs = [(x if isinstance(x, tuple) else (x, None)) for x in learned]
-    assert all(t is not None for _, t in pairs)
-    across = [pr for pr, t_meas in pairs if true_of_cmd[pr.cmd.seq] < 10.0 + k_step * DT <= t_meas]
-    wrong = [pr for pr, t_meas in pairs if not math.isclose(t_meas - true_of_cmd[pr.cmd.seq], TAU, abs_tol=1e-6)]
+            cmd = p.observe(_obs(t_true + off))
+            if cmd is not None:
+                learned.append((cmd.seq, t_true))
+    across = [s for s, t_meas in learned if true_of_cmd[s] < 10.0 + k_step * DT <= t_meas]
+    wrong = [s for s, t_meas in learned if not math.isclose(t_meas - true_of_cmd[s], TAU, abs_tol=1e-6)]
     assert across == [] and wrong == []
-    assert len(pairs) >= n - lag - 2 * lag - 2  # only the step's window is lost
-    assert max(pr.cmd.seq for pr, _ in pairs) == n - 1 - lag  # pairing resumed
+    assert len(learned) >= n - lag - 2 * lag - 2  # only the step's window is lost
+    assert max(s for s, _ in learned) == n - 1 - lag  # pairing resumed
     if step < 0:
         assert p.counts.clock_steps >= 1 and p.counts.clock_skipped >= 1
     else:
@@ -186,7 +185,7 @@ def test_auto_follows_the_estimate_smoothly_and_within_bounds() -> None:
     est = DelayEstimator(TAU, 3, auto=True)
     taus = _plant_run(est, 0.13, 30.0)
     steps = np.abs(np.diff(taus))
-    assert steps.max() <= 0.5 * DT + 1e-12  # at most half a period per estimate
+    assert steps.max() <= DT + 1e-9  # at most one period per estimate (every 2 s)
     assert abs(taus[-1] - 0.13) <= DT
     far = DelayEstimator(TAU, 3, auto=True)
     _plant_run(far, 0.35, 30.0)
