@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 WINDOW = 6.0  # s of measurements per estimate
-EVERY = 2.0  # s of measurement stamps between estimates
+EVERY = 2.0  # s of measurement stamps between estimates with tau = "auto"
+EVERY_CHECK = 6.0  # ... and with a configured τ (the estimate only checks it: a third of the cost)
 MAX_FIT = 600  # measurements per window fitted at most (evenly thinned beyond 100 Hz): bounds the cost
 VOTES = 5  # windows whose agreement makes the confidence
 CONFIDENT = 0.8  # share of agreeing windows before "auto" moves
@@ -59,12 +60,13 @@ class DelayEstimator:
     """One robot's τ estimate; ``add`` each measurement, ``update`` when it says so."""
 
     def __init__(self, tau: float, n_axes: int, *, auto: bool = False, lo: float = 0.0,
-                 hi: float | None = None, capacity: int = 2048) -> None:
+                 hi: float | None = None, capacity: int = 2048, every: float | None = None) -> None:
         self.configured = float(tau)
         self.auto = bool(auto)
         self.n_axes = n_axes
         self.lo = float(lo)
         self.hi = float(hi) if hi is not None else max(2.0 * tau, tau + 0.1)
+        self.every = float(every) if every is not None else (EVERY if auto else EVERY_CHECK)
         self.tau = float(tau)
         """the τ pairing uses: the configured one, or with auto the estimate once confident"""
         # the measurements, in a ring of plain arrays: kept Python lists would be thousands of
@@ -100,9 +102,9 @@ class DelayEstimator:
         if self._n < cap:
             self._n += 1
         if self._next == -math.inf:
-            self._next = t + EVERY
+            self._next = t + self.every
         if t >= self._next:
-            self._next = t + EVERY
+            self._next = t + self.every
             return True
         return False
 
@@ -117,7 +119,7 @@ class DelayEstimator:
             if self._sum is None or self._sum.shape != score.shape or self._lags is None \
                     or not np.allclose(self._lags, lags):
                 self._sum, self._lags = np.zeros_like(score), lags
-            self._sum = self._sum * math.exp(-EVERY / MEMORY) + score
+            self._sum = self._sum * math.exp(-self.every / MEMORY) + score
             self._votes.append(float(lags[np.unravel_index(np.argmin(score), score.shape)[1]]))
             estimate = _refined_min(lags, self._sum)
             votes = np.array(self._votes)

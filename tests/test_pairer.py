@@ -174,7 +174,7 @@ def _plant_run(est: DelayEstimator, delay: float, seconds: float, seed: int = 0,
 @pytest.mark.parametrize("delay", [0.07, 0.13])
 def test_the_delay_estimate_finds_the_dead_time(delay: float) -> None:
     est = DelayEstimator(TAU, 3, auto=False)
-    _plant_run(est, delay, 20.0)
+    _plant_run(est, delay, 40.0)  # a configured τ is checked every 6 s: 5 windows to be confident
     st = est.state
     assert st.estimate is not None and abs(st.estimate - delay) <= DT, st
     assert st.confidence >= 0.8 and st.period == pytest.approx(DT)
