@@ -210,3 +210,49 @@ def test_tau_auto_in_the_fleet_file() -> None:
     assert not b.tau_auto and b.config_dict()["tau_auto"] is False
     with pytest.raises(ConfigError, match="classes.c.tau"):
         parse_fleet('[classes.c]\npreset = "ssl_omni"\ntau = "sometimes"\n')
+
+
+# --------------------------------------------------------------------------- the server's view
+def test_worker_reports_a_delay_that_differs_from_the_configured_tau() -> None:
+    """Class "fast" says τ = 0.1 s; the robot's measurements follow its commands by 0.15 s. The
+    learning worker measures it, shows it in info (beside the configured τ) and records one
+    tau_mismatch event."""
+    from pathlib import Path
+
+    from ffcomp.schemas.checks import validate
+    from ffcomp.service.config import load_fleet
+    from ffcomp.service.robot import RobotSlot
+    from ffcomp.service.worker import LearningWorker
+    from test_server_worker import ListRecorder
+
+    fleet = load_fleet(Path(__file__).parent / "data" / "fleets" / "test_fleet.toml")
+    slot = RobotSlot("pair-delay", fleet.class_for("pair-delay"))
+    rec = ListRecorder()
+    w = LearningWorker(capacity=20_000, publish_interval=0.0, summary_interval=0.0, recorder=rec, slots=lambda: [slot])
+    rng = np.random.default_rng(3)
+    n, d = 4500, 15
+    u = np.repeat(rng.uniform(-1, 1, (n // 30 + 1, 3)), 30, axis=0)[:n] + 0.02 * rng.standard_normal((n, 3))
+    v = np.zeros(3)
+    a = math.exp(-DT / 0.025)
+    for k in range(n):  # queued before the worker starts: its order is the order of the stream
+        t = 200.0 + k * DT
+        w.push_command(slot, (t, k, np.concatenate([u[k], np.zeros(3)]), (0.0, 0.0, 0.0)))
+        if k >= d:
+            v = a * v + (1 - a) * u[k - d]
+            w.push_observe(slot, codec_observe(t, v + 0.02 * rng.standard_normal(3)))
+    w.start()
+    w.stop(timeout=60.0)
+    assert w.queued() == 0
+    info = validate("admin_info", slot.info_message())
+    delay = info["delay"]
+    assert delay["tau"] == 0.1 and delay["tau_used"] == 0.1 and delay["tau_auto"] is False
+    assert abs(delay["tau_estimate"] - 0.15) <= DT and delay["confidence"] >= 0.8
+    events = [m for m in rec.of("event", "pair-delay") if m["event"] == "tau_mismatch"]
+    assert len(events) == 1 and abs(events[0]["detail"]["tau_estimate"] - 0.15) <= DT
+    validate("event", events[0])
+
+
+def codec_observe(t: float, v: np.ndarray) -> dict:
+    from ffcomp.schemas import codec
+
+    return codec.observe(t, v.tolist())
