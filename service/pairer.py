@@ -70,14 +70,6 @@ class Pairer:
     def held(self) -> int:
         return len(self._held)
 
-    def clear(self) -> None:
-        """Forget commands, held observes and the delay window (a reset of the robot)."""
-        self.history.clear()
-        self._held.clear()
-        self._fallback_wait.clear()
-        self._obs_t = self._epoch = None
-        self.delay.reset()
-
     # ------------------------------------------------------------------ commands
     def command(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> Released:
         """Remember a command (what predict answered); the held observes it releases."""
@@ -216,7 +208,7 @@ class Pairer:
                 if newest is None or newest < seq <= newest + SEQ_AHEAD:
                     return "early"
                 return "seq_unknown"
-            lag = t - hist._times[i]  # noqa: SLF001
+            lag = t - hist.t_of(i)
             if not -tol <= lag <= tau + SEQ_SLACK:  # seq wins, but t must be plausible for it
                 return "seq_t_mismatch"
         else:

@@ -127,6 +127,9 @@ class CommandHistory:
     def command(self, i: int) -> Command:
         return self._command(i)
 
+    def t_of(self, i: int) -> float:
+        return self._times[i]
+
     def is_used(self, i: int) -> bool:
         return self._used[i]
 

@@ -199,6 +199,7 @@ class LocalCompensation:
         self._unpaired += self.pairer.unpaired - before
         if self.pairer.tau != tau:
             self.tau_changes.append((self._predicts, self.pairer.tau))
+        self.pairer.events.clear()  # the server records these; nothing here reads them
 
     def _learn(self, pairs) -> None:
         for cmd, obs in pairs:

@@ -153,3 +153,44 @@ def test_experiment_signal_quick(tmp_path: Path) -> None:
     res["timeouts"]["rel_reported"] = 0.0
     assert signal.targets(res)["timeouts_within_5pct"]["met"] is True
     assert (tmp_path / "signal.md").read_text().startswith("## Learning signal")
+
+
+def test_the_client_reports_its_fallbacks_with_the_next_observe_single_and_batch() -> None:
+    """No server: every predict falls back (the query went out, nobody answered). The next observe
+    of that robot lists those seqs once, by itself (batch observes per robot)."""
+    import zenoh
+
+    port = free_port()
+    conf = zenoh.Config.from_json5(json.dumps({
+        "mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "connect": {"endpoints": []}}))
+    got: list[tuple[str, dict]] = []
+    with zenoh.open(conf) as listener:
+        sub = listener.declare_subscriber("ffcomp/**", lambda s: got.append((str(s.key_expr), codec.unpack(s.payload.to_bytes()))))
+        with CompensationClient(f"tcp/127.0.0.1:{port}", timeout=0.05, backoff_after=0) as client:
+            bot = client.robot("fb-1")
+            deadline = time.monotonic() + 10.0
+            while not got:  # until the client's puts reach the listener (session connected)
+                assert time.monotonic() < deadline, "no connection to the listener"
+                bot.observe([0.0, 0.0, 0.0], t=0.0)
+                time.sleep(0.02)
+            time.sleep(0.1)
+            got.clear()
+            assert all(bot.predict([0.1, 0.0, 0.0], t=1.0 + 0.01 * k).fallback for k in range(3))
+            bot.observe([0.0, 0.0, 0.0], t=1.1)
+            bot.observe([0.0, 0.0, 0.0], t=1.11)
+            r = client.predict_batch({"fb-2": [0.1, 0.0, 0.0], "fb-3": [0.2, 0.0, 0.0]}, t=2.0)
+            assert r["fb-2"].fallback and r["fb-3"].fallback
+            client.observe_batch({"fb-2": [0.0, 0.0, 0.0], "fb-3": [0.0, 0.0, 0.0]}, t=2.1)
+            client.observe_batch({"fb-2": [0.0, 0.0, 0.0]}, t=2.11)
+            deadline = time.monotonic() + 5.0
+            while len(got) < 4 and time.monotonic() < deadline:
+                time.sleep(0.02)
+        sub.undeclare()
+    single = [m for k, m in got if k == "ffcomp/robot/fb-1/observe"]
+    batches = [m["observations"] for k, m in got if k == "ffcomp/batch/observe"]
+    assert [m.get("fallbacks") for m in single] == [[0, 1, 2], None]
+    for m in single:
+        codec.decode_observe(codec.encode(m))  # valid Observe messages
+    assert batches[0]["fb-2"]["fallbacks"] == [0] and batches[0]["fb-3"]["fallbacks"] == [0]
+    assert "fallbacks" not in batches[1]["fb-2"]
