@@ -18,8 +18,8 @@ that fast.
 
 Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
 periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
-the confidence reaches ``CONFIDENT``, by at most ``MAX_STEP`` command periods per window and within
-[``lo``, ``hi``]. Pure: numpy only, called by the learning worker (never on the predict path).
+the confidence reaches ``CONFIDENT``, towards the estimate rounded to whole command periods, by at
+most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]. Pure: numpy only, called by the learning worker (never on the predict path).
 """
 from __future__ import annotations
 
@@ -126,9 +126,11 @@ class DelayEstimator:
             confidence = float(np.sum(np.abs(votes - estimate) <= AGREE_PERIODS * period + 1e-9)) / VOTES
         self.state = DelayState(estimate, confidence, period, st.windows + 1)
         if self.auto and estimate is not None and period and confidence >= CONFIDENT:
+            # a whole number of periods: between two commands a τ could leave every measurement
+            # farther than the pairing tolerance from both (tolerance < half a period)
             step = MAX_STEP * period
-            target = min(max(estimate, self.lo), self.hi)
-            self.tau = self.tau + max(-step, min(step, target - self.tau))
+            target = min(max(round(estimate / period) * period, self.lo), self.hi)
+            self.tau = target if abs(target - self.tau) <= step else self.tau + math.copysign(step, target - self.tau)
         return self.state
 
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None

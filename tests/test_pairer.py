@@ -213,19 +213,24 @@ def test_tau_auto_in_the_fleet_file() -> None:
 
 
 # --------------------------------------------------------------------------- the server's view
-def test_worker_reports_a_delay_that_differs_from_the_configured_tau() -> None:
+@pytest.mark.parametrize("auto", [False, True])
+def test_worker_reports_a_delay_that_differs_from_the_configured_tau(auto: bool) -> None:
     """Class "fast" says τ = 0.1 s; the robot's measurements follow its commands by 0.15 s. The
     learning worker measures it, shows it in info (beside the configured τ) and records one
-    tau_mismatch event."""
+    tau_mismatch event; with tau = "auto" pairing then uses the measured delay."""
     from pathlib import Path
 
     from ffcomp.schemas.checks import validate
-    from ffcomp.service.config import load_fleet
+    from ffcomp.service.config import parse_fleet
     from ffcomp.service.robot import RobotSlot
     from ffcomp.service.worker import LearningWorker
     from test_server_worker import ListRecorder
 
-    fleet = load_fleet(Path(__file__).parent / "data" / "fleets" / "test_fleet.toml")
+    text = (Path(__file__).parent / "data" / "fleets" / "test_fleet.toml").read_text()
+    if auto:
+        text = text.replace('[classes.fast]\nlearner = "rls"\ntau = 0.1', '[classes.fast]\nlearner = "rls"\ntau = "auto"')
+    fleet = parse_fleet(text)
+    assert fleet.class_for("pair-delay").tau_auto is auto
     slot = RobotSlot("pair-delay", fleet.class_for("pair-delay"))
     rec = ListRecorder()
     w = LearningWorker(capacity=20_000, publish_interval=0.0, summary_interval=0.0, recorder=rec, slots=lambda: [slot])
@@ -245,8 +250,17 @@ def test_worker_reports_a_delay_that_differs_from_the_configured_tau() -> None:
     assert w.queued() == 0
     info = validate("admin_info", slot.info_message())
     delay = info["delay"]
-    assert delay["tau"] == 0.1 and delay["tau_used"] == 0.1 and delay["tau_auto"] is False
+    assert delay["tau"] == 0.1 and delay["tau_auto"] is auto
     assert abs(delay["tau_estimate"] - 0.15) <= DT and delay["confidence"] >= 0.8
+    if auto:
+        assert abs(delay["tau_used"] - 0.15) <= DT
+        lags = [m["t_meas"] - m["t_cmd"] for m in rec.of("sample", "pair-delay")[-100:]]
+        assert abs(delay["tau_used"] - round(delay["tau_used"] / DT) * DT) < 1e-9  # whole periods
+        assert all(abs(lag - 0.15) <= 1e-6 for lag in lags)  # pairing followed it
+    else:
+        assert delay["tau_used"] == 0.1
+        lags = [m["t_meas"] - m["t_cmd"] for m in rec.of("sample", "pair-delay")[-100:]]
+        assert all(abs(lag - 0.1) <= TOL for lag in lags)
     events = [m for m in rec.of("event", "pair-delay") if m["event"] == "tau_mismatch"]
     assert len(events) == 1 and abs(events[0]["detail"]["tau_estimate"] - 0.15) <= DT
     validate("event", events[0])

@@ -179,9 +179,9 @@ def _case(opts: Options, p: dict, key: int, progress: Progress, note: str, *, li
 
 def _settle(changes: list[tuple[float, float]], true_tau: float) -> float | None:
     """Seconds of driving after which τ in use stays within SETTLE_BAND of the true delay."""
-    settled: float | None = 0.0 if changes and abs(changes[0][1] - true_tau) <= SETTLE_BAND else None
+    settled: float | None = 0.0 if changes and abs(changes[0][1] - true_tau) <= SETTLE_BAND + 1e-9 else None
     for t, tau in changes:
-        inside = abs(tau - true_tau) <= SETTLE_BAND
+        inside = abs(tau - true_tau) <= SETTLE_BAND + 1e-9
         if inside and settled is None:
             settled = t
         elif not inside:
@@ -253,7 +253,7 @@ def targets(res: dict) -> dict[str, Any]:
     for name, d in res["delay"].items():
         out[f"delay_{name}_settles"] = {"value": d["settle_s"], "limit": SETTLE_WITHIN,
                                         "met": d["settle_s"] is not None and d["settle_s"] <= SETTLE_WITHIN
-                                        and abs(d["tau_final"] - d["true_delay"]) <= SETTLE_BAND}
+                                        and abs(d["tau_final"] - d["true_delay"]) <= SETTLE_BAND + 1e-9}
         out[f"delay_{name}_rmse_within_10pct"] = {"value": d["rel_auto"], "limit": TOL_DELAY,
                                                   "met": d["rel_auto"] <= TOL_DELAY}
     for k, v in res["clock"]["runs"].items():
