@@ -166,7 +166,7 @@ def test_malformed_batches_get_errors_and_change_nothing(raw) -> None:
         sub.undeclare()
     assert got[0]["code"] == "bad_field" and "oops" in got[0]["message"]
     after = raw.wait_info(robot, lambda i: i["counters"]["errors"] >= 2)
-    assert {k: v for k, v in after.items() if k not in ("counters", "recorder")} == before
+    assert {k: v for k, v in after.items() if k not in ("counters", "pairing", "recorder")} == before
     ok, replies = batch_query(raw, {robot: good})  # still serving
     assert ok and replies[robot]["seq"] == 900
 

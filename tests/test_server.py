@@ -90,10 +90,10 @@ def raw(server):
 
 
 def model_state(raw: Raw, robot: str) -> dict:
-    """Everything about a robot's model that must not change (its counters and the server-wide
-    recorder stats excluded)."""
+    """Everything about a robot's model that must not change (its counters, the pairing counts of
+    its traffic and the server-wide recorder stats excluded)."""
     info = raw.info(robot)
-    return {k: v for k, v in info.items() if k not in ("counters", "recorder")}
+    return {k: v for k, v in info.items() if k not in ("counters", "pairing", "recorder")}
 
 
 # --------------------------------------------------------------------------- basics
@@ -297,7 +297,7 @@ def test_malformed_messages_get_errors_and_change_nothing(raw) -> None:
 
     # still serving, and the model is exactly what it was
     after = raw.wait_info(robot, lambda i: i["counters"]["errors"] >= errors_before + len(BAD_PREDICTS) + 1 + len(bad_observes))
-    assert {k: v for k, v in after.items() if k not in ("counters", "recorder")} == before
+    assert {k: v for k, v in after.items() if k not in ("counters", "pairing", "recorder")} == before
     assert after["counters"]["observes"] == 70 and after["counters"]["paired"] == 70
     pred_after = raw.predict(robot, 50.0, 1001, v, a)
     assert pred_after["delta_v"] == pred_before["delta_v"] and pred_after["v_cmd"] == pred_before["v_cmd"]
