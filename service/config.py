@@ -204,6 +204,8 @@ def _robot_class(name: str, t: dict[str, Any]) -> RobotClass:
     except (ConfigError, TypeError) as exc:
         raise ConfigError(f"{path}.settings: {exc}") from None
     tau_auto = t.get("tau") == "auto"  # the preset's (or the default) τ is the starting point
+    if isinstance(t.get("tau"), str) and not tau_auto:
+        raise ConfigError(f'{path}.tau: must be a finite number >= 0 or "auto", got {t["tau"]!r}')
     tau = _number(base.get("tau", 0.1) if tau_auto else t.get("tau", base.get("tau", 0.1)), f"{path}.tau", minimum=0.0)
     tolerance = _number(t.get("tolerance", base.get("tolerance", 0.01)), f"{path}.tolerance", minimum=0.0)
     history = _integer(t.get("history", base.get("history", 2048)), f"{path}.history", minimum=1)

@@ -208,7 +208,7 @@ def test_tau_auto_in_the_fleet_file() -> None:
     a, b = fleet.classes["a"], fleet.classes["b"]
     assert a.tau_auto and a.tau == 0.1 and a.config_dict()["tau_auto"] is True
     assert not b.tau_auto and b.config_dict()["tau_auto"] is False
-    with pytest.raises(ConfigError, match="classes.c.tau"):
+    with pytest.raises(ConfigError, match='classes.c.tau: .* or "auto"'):
         parse_fleet('[classes.c]\npreset = "ssl_omni"\ntau = "sometimes"\n')
 
 
