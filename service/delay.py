@@ -1,0 +1,210 @@
+"""The command -> measurement delay τ of one robot, measured online from its own traffic.
+
+A robot executes the command it received τ_cmd after it was sent and the measurement of that motion
+is stamped τ_meas later, so on the sender's clock the measured velocity follows the commanded one
+(v_des + Δv actually applied) by τ = τ_cmd + τ_meas, smoothed by the robot's own response. The
+estimator explains each window of measurements by the commands through a dead time L and a first
+order lag T (the motors), ``v_meas(t) ≈ g·y(t − L) + b`` with ``y`` the commands low-passed with
+time constant T, per axis, and keeps the (T, L) that leaves the least unexplained variance
+(1 − ρ², summed over the axes), summed over the recent windows with forgetting. Modelling T is what
+makes L the dead time: fitting the delay alone also absorbs the motors' lag (measured in the SSL
+simulation: 150-170 ms for a true delay of 130 ms with 25 ms motors).
+
+Lags shorter than ``MIN_LAG_PERIODS`` command periods are not searched: an AI that steers on the
+measured pose (a heading controller, position feedback) puts each frame's noise into its next
+commands, and the same noise is in the velocity measured from that frame, so commands and
+measurements correlate at lags of about zero whatever the robot's delay. No radio + vision link is
+that fast.
+
+Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
+periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
+the confidence reaches ``CONFIDENT``, towards the estimate rounded to whole command periods, by at
+most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]. Pure: numpy only, called by the learning worker (never on the predict path).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+WINDOW = 6.0  # s of measurements per estimate
+EVERY = 2.0  # s of measurement stamps between estimates with tau = "auto"
+EVERY_CHECK = 6.0  # ... and with a configured τ (the estimate only checks it: a third of the cost)
+MAX_FIT = 600  # measurements per window fitted at most (evenly thinned beyond 100 Hz): bounds the cost
+VOTES = 5  # windows whose agreement makes the confidence
+CONFIDENT = 0.8  # share of agreeing windows before "auto" moves
+MAX_STEP = 1.0  # command periods "auto" may move per window
+MIN_MEAS = 100  # measurements in a window before it is used
+MIN_FIT = 50  # of them usable (a command next to each lag) after thinning
+MIN_LAG_PERIODS = 3  # shorter lags are not considered: see the module doc
+LAG_PERIODS = (0, 1, 2, 3, 5, 8)  # first-order time constants tried, in command periods
+MEMORY = 30.0  # s: windows this old weigh 1/e in the estimate
+AGREE_PERIODS = 1.5  # a window agrees with the estimate when its best lag is this close
+
+
+@dataclass(frozen=True, slots=True)
+class DelayState:
+    estimate: float | None
+    """the dead time that best explains the recent windows (s), None until one was usable"""
+    confidence: float
+    """share of the last VOTES windows within one period of the estimate"""
+    period: float | None
+    """median command interval seen (s)"""
+    windows: int
+    """windows evaluated since the last reset"""
+
+
+class DelayEstimator:
+    """One robot's τ estimate; ``add`` each measurement, ``update`` when it says so."""
+
+    def __init__(self, tau: float, n_axes: int, *, auto: bool = False, lo: float = 0.0,
+                 hi: float | None = None, capacity: int = 2048, every: float | None = None) -> None:
+        self.configured = float(tau)
+        self.auto = bool(auto)
+        self.n_axes = n_axes
+        self.lo = float(lo)
+        self.hi = float(hi) if hi is not None else max(2.0 * tau, tau + 0.1)
+        self.every = float(every) if every is not None else (EVERY if auto else EVERY_CHECK)
+        self.tau = float(tau)
+        """the τ pairing uses: the configured one, or with auto the estimate once confident"""
+        # the measurements, in a ring of plain arrays: kept Python lists would be thousands of
+        # objects per robot for the cyclic garbage collector to walk (service/pairing.py)
+        self._tbuf = np.zeros(capacity)
+        self._vbuf = np.zeros((capacity, n_axes))
+        self._n = 0  # measurements held (<= capacity)
+        self._end = 0  # ring index of the next write
+        self._last_t = -math.inf
+        self._votes: deque[float] = deque(maxlen=VOTES)
+        self._sum: np.ndarray | None = None  # score tables summed with forgetting
+        self._lags: np.ndarray | None = None
+        self._next = -math.inf
+        self.state = DelayState(None, 0.0, None, 0)
+
+    def reset(self) -> None:
+        """Forget the measurements (a clock step: old stamps no longer compare); keep τ in use."""
+        self._n = self._end = 0
+        self._last_t = -math.inf
+        self._next = -math.inf
+        self._votes.clear()
+
+    def add(self, t: float, v_meas: list[float]) -> bool:
+        """Remember one measurement; True when an estimate is due (call :meth:`update`)."""
+        if t < self._last_t:
+            return False  # out of order: the window stays sorted
+        self._last_t = t
+        i = self._end
+        self._tbuf[i] = t
+        self._vbuf[i] = v_meas
+        cap = len(self._tbuf)
+        self._end = (i + 1) % cap
+        if self._n < cap:
+            self._n += 1
+        if self._next == -math.inf:
+            self._next = t + self.every
+        if t >= self._next:
+            self._next = t + self.every
+            return True
+        return False
+
+    def update(self, cmd_t: np.ndarray, cmd_u: np.ndarray) -> DelayState:
+        """One estimate from the measurement window and the commands (stamps, v_cmd applied)."""
+        st = self.state
+        period = _period(cmd_t) or st.period
+        table = self._window_table(cmd_t, cmd_u, period)
+        estimate, confidence = st.estimate, st.confidence
+        if table is not None:
+            lags, score = table
+            if self._sum is None or self._sum.shape != score.shape or self._lags is None \
+                    or not np.allclose(self._lags, lags):
+                self._sum, self._lags = np.zeros_like(score), lags
+            self._sum = self._sum * math.exp(-self.every / MEMORY) + score
+            self._votes.append(float(lags[np.unravel_index(np.argmin(score), score.shape)[1]]))
+            estimate = _refined_min(lags, self._sum)
+            votes = np.array(self._votes)
+            confidence = float(np.sum(np.abs(votes - estimate) <= AGREE_PERIODS * period + 1e-9)) / VOTES
+        self.state = DelayState(estimate, confidence, period, st.windows + 1)
+        if self.auto and estimate is not None and period and confidence >= CONFIDENT:
+            # a whole number of periods: between two commands a τ could leave every measurement
+            # farther than the pairing tolerance from both (tolerance < half a period)
+            step = MAX_STEP * period
+            target = min(max(round(estimate / period) * period, self.lo), self.hi)
+            self.tau = target if abs(target - self.tau) <= step else self.tau + math.copysign(step, target - self.tau)
+        return self.state
+
+    def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lags, unexplained variance per (time constant, lag)) of the current window, or None."""
+        if period is None or self._n < MIN_MEAS or len(cmd_t) < MIN_MEAS:
+            return None
+        order = (np.arange(self._end - self._n, self._end)) % len(self._tbuf)  # oldest first
+        mt = self._tbuf[order]
+        order = order[mt >= mt[-1] - WINDOW]
+        order = order[:: max(1, -(-len(order) // MAX_FIT))]
+        mt = self._tbuf[order]
+        mv = self._vbuf[order]
+        lags = np.arange(max(self.lo, MIN_LAG_PERIODS * period), self.hi + 0.5 * period, period)
+        if len(lags) < 3 or len(mt) < MIN_MEAS:
+            return None
+        # nearest command to each (measurement stamp - lag); only measurements with one close by,
+        # and only once the low-pass has seen enough commands before them
+        target = mt[None, :] - lags[:, None]
+        j = np.clip(np.searchsorted(cmd_t, target), 1, len(cmd_t) - 1)
+        j = np.where(target - cmd_t[j - 1] < cmd_t[j] - target, j - 1, j)
+        ok = np.all(np.abs(cmd_t[j] - target) <= 0.5 * period + 1e-9, axis=0)
+        ok &= (mt - lags[-1]) >= cmd_t[0] + 8 * max(LAG_PERIODS) * period
+        j = j[:, ok]
+        v = mv[ok]
+        if len(v) < MIN_FIT:
+            return None
+        v = v - v.mean(axis=0)
+        vv = np.sum(v * v, axis=0)
+        axes = vv > 1e-12
+        if not axes.any():
+            return None
+        v, vv = v[:, axes], vv[axes]
+        u = cmd_u[:, axes]
+        score = np.empty((len(LAG_PERIODS), len(lags)))
+        for row, k in enumerate(LAG_PERIODS):
+            y = _low_pass(u, k)[j]  # (lags, measurements, axes)
+            y = y - y.mean(axis=1, keepdims=True)
+            yy = np.einsum("lma,lma->la", y, y)
+            yv = np.einsum("lma,ma->la", y, v)
+            rho2 = np.where(yy > 1e-12, yv * yv / np.maximum(yy, 1e-300) / vv, 0.0)
+            score[row] = np.sum(1.0 - rho2, axis=1)
+        return lags, score
+
+
+def _low_pass(u: np.ndarray, periods: int) -> np.ndarray:
+    """First-order lag of time constant ``periods`` command periods, per column (causal FIR)."""
+    if periods == 0:
+        return u
+    a = math.exp(-1.0 / periods)
+    n = 8 * periods  # a^n < 4e-4: the kernel is cut there
+    kernel = (1.0 - a) * a ** np.arange(n)
+    kernel /= kernel.sum()
+    out = np.empty_like(u)
+    for c in range(u.shape[1]):
+        out[:, c] = np.convolve(u[:, c], kernel)[: len(u)]
+    return out
+
+
+def _refined_min(lags: np.ndarray, table: np.ndarray) -> float:
+    """The lag of the table's minimum, refined between grid points by a parabola."""
+    row, k = np.unravel_index(np.argmin(table), table.shape)
+    r = table[row]
+    if 0 < k < len(r) - 1:
+        a, b, c = r[k - 1], r[k], r[k + 1]
+        den = a - 2 * b + c
+        if den > 0:
+            return float(lags[k] + 0.5 * (a - c) / den * (lags[1] - lags[0]))
+    return float(lags[k])
+
+
+def _period(t: np.ndarray) -> float | None:
+    if len(t) < 3:
+        return None
+    d = np.diff(t)
+    d = d[d > 0]
+    return float(np.median(d)) if len(d) else None
