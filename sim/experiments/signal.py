@@ -24,8 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ffcomp.service.compensator import Compensator, CompensatorSettings
-from ffcomp.service.learners import make
+from ffcomp.service.config import RobotClass
 from ffcomp.sim.ai import LocalCompensation
 from ffcomp.sim.experiments.common import Options, drive, md_table, write_json
 from ffcomp.sim.metrics import omni_metrics
@@ -72,10 +71,9 @@ class SignalBackend(Backend):
 
     name = "in-process"
 
-    def compensation(self, robot_id: str, learner: str, params: dict, settings: CompensatorSettings,
-                     tau: float, tolerance: float) -> LocalCompensation:
-        comp = Compensator(make(learner, settings.n_in, settings.n_axes, **params), settings)
-        lc = LocalCompensation(comp, self.tau, tolerance, fallback_p=self.fallback_p,
+    def compensation(self, robot_id: str, cls: RobotClass) -> LocalCompensation:
+        """The robot class as shipped, with this case's τ (configured or auto) and link."""
+        lc = LocalCompensation(cls.make_compensator(), self.tau, cls.tolerance, fallback_p=self.fallback_p,
                                report_fallbacks=self.report_fallbacks, tau_auto=self.tau_auto,
                                rng=np.random.default_rng(self.seed), fallback_burst=self.fallback_burst)
         self.made.append(lc)
