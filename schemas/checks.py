@@ -15,6 +15,7 @@ server's check.
 from __future__ import annotations
 
 import re
+import reprlib
 import sys
 from typing import Any, Callable
 
@@ -27,10 +28,19 @@ _FMAX = sys.float_info.max
 _MISSING = object()
 MAX_AXES = 64
 MAX_STATE = 192
+INT_MAX = 2**63 - 1
+"""the largest integer ("count", e.g. seq) the contract accepts: every side can hold it in an int64
+(msgpack and numpy cannot carry 1e308 or 2.0**64 as an integer)"""
+
+# A hostile message can nest lists ~1000 deep inside msgpack's limit: a plain repr() of that
+# raises RecursionError. reprlib stops at a few levels and items, whatever the depth.
+_repr = reprlib.Repr()
+_repr.maxlevel, _repr.maxlist, _repr.maxdict, _repr.maxtuple = 3, 8, 8, 8
+_repr.maxstring, _repr.maxother, _repr.maxlong = 60, 60, 60
 
 
 def _show(value: Any) -> str:
-    r = repr(value)
+    r = _repr.repr(value) if type(value) in (list, dict, tuple) else repr(value)
     return r if len(r) <= 60 else r[:57] + "..."
 
 
@@ -67,9 +77,14 @@ def is_int(x: Any) -> bool:
     return t is int or (t is float and x.is_integer())
 
 
+def is_count(x: Any) -> bool:
+    """A "count" of the schemas: an integer in 0..INT_MAX (an integral float too, e.g. 7.0)."""
+    return is_int(x) and 0 <= x <= INT_MAX
+
+
 def count(x: Any, path: str) -> None:
-    if not (is_int(x) and x >= 0):
-        fail(path, "must be an integer >= 0", x)
+    if not is_count(x):
+        fail(path, f"must be an integer in 0..{INT_MAX}", x)
 
 
 def positive_int(x: Any, path: str) -> None:
@@ -276,7 +291,7 @@ def check_predict_request(m: Any) -> None:
         and m.get("v") == 1 and type(m["v"]) in (int, float)
         and _PREDICT_REQUEST_FIELDS.issuperset(m)
         and is_finite_number(m.get("t", _MISSING))
-        and is_int(s := m.get("seq", _MISSING)) and s >= 0
+        and is_count(m.get("seq", _MISSING))
         and _fast_vector(m.get("v_des"), 1)
         and ((a := m.get("a_des")) is None or _fast_vector(a, 1))
         and ((e := m.get("extra")) is None or _fast_vector(e, 0))
@@ -293,7 +308,7 @@ def check_observe(m: Any) -> None:
         and _OBSERVE_FIELDS.issuperset(m)
         and is_finite_number(m.get("t", _MISSING))
         and _fast_vector(m.get("v_meas"), 1)
-        and ((s := m.get("seq")) is None or (is_int(s) and s >= 0))
+        and ((s := m.get("seq")) is None or is_count(s))
     ):
         return
     _generic_observe(m)

@@ -18,7 +18,7 @@ from typing import Any, Sequence, TypedDict
 
 import msgpack
 
-from ffcomp.schemas.checks import VALIDATORS, is_int, validate
+from ffcomp.schemas.checks import VALIDATORS, is_count, validate
 from ffcomp.schemas.errors import ERROR_CODES, MessageError
 
 VERSION = 1
@@ -114,7 +114,7 @@ def unpack_large(data: Any) -> Any:
 def _seq_of(msg: Any) -> int | None:
     if type(msg) is dict:
         s = msg.get("seq")
-        if is_int(s) and s >= 0:
+        if is_count(s):
             return int(s)
     return None
 

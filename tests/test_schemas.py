@@ -26,7 +26,7 @@ VALIDATORS = {name: jsonschema.Draft202012Validator(json_schema(name)) for name 
 
 # ----------------------------------------------------------------------------- strategies
 finite = st.floats(allow_nan=False, allow_infinity=False) | st.integers(-(10**6), 10**6)
-count = st.integers(0, 2**63) | st.integers(0, 1000).map(float)
+count = st.integers(0, 2**63 - 1) | st.integers(0, 1000).map(float)
 boolean = st.booleans()
 text = st.text(max_size=12)
 ID_CHARS = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-"
@@ -90,7 +90,7 @@ VALID |= {
 
 TRICKY = st.sampled_from([
     None, True, False, 0, 1, -1, 1.0, 0.5, -0.0, 2.0, 7.5, float("nan"), float("inf"), float("-inf"),
-    2**63, 2**64 + 1, 10**400, -(10**400), sys.float_info.max, -sys.float_info.max, 1e-320, "", "1", "x\n",
+    2**63, 2**63 - 1, 2.0**63, 2.0**64, 1e308, 2**64 + 1, 10**400, -(10**400), sys.float_info.max, -sys.float_info.max, 1e-320, "", "1", "x\n",
     "robot-1\n", "ab*", "a" * 65, b"bytes", [], [1.0], [float("nan")], [True], {}, {"v": 1}, [[1.0]],
 ])
 anything = TRICKY | st.recursive(json_leaf | st.floats() | st.binary(max_size=4),
@@ -220,6 +220,32 @@ def test_predict_request_errors_name_the_field(change: dict, code: str, names: s
     assert names in str(exc.value)
     if code == "bad_field" and "seq" not in change:
         assert exc.value.seq == 3  # the seq is echoed so that the client can match the error
+
+
+@pytest.mark.parametrize("seq", [1e308, 2.0**64, 2.0**63, 2**63])
+@pytest.mark.parametrize("kind", ["predict_request", "observe"])
+def test_integers_beyond_int64_are_bad_field(kind: str, seq: float) -> None:
+    """An integral float is a JSON-Schema integer: 1e308 passed and then broke the reply (OverflowError)."""
+    m = {**GOOD_REQ, "seq": seq} if kind == "predict_request" else {"v": 1, "t": 1.0, "v_meas": [0.0], "seq": seq}
+    assert not VALIDATORS[kind].is_valid(m)
+    with pytest.raises(MessageError) as exc:
+        codec.decode(kind, codec.encode(m))
+    assert exc.value.code == "bad_field" and exc.value.field == "seq" and exc.value.seq is None
+    ok = {**m, "seq": 2**63 - 1}
+    assert VALIDATORS[kind].is_valid(ok) and codec.decode(kind, codec.encode(ok))["seq"] == 2**63 - 1
+
+
+@pytest.mark.parametrize("field", ["v_des", "a_des", "extra"])
+def test_deeply_nested_values_are_bad_field(field: str) -> None:
+    """~1000 levels fit msgpack's limit; the error message's repr of them raised RecursionError."""
+    deep: list = [0.0]
+    for _ in range(1000):
+        deep = [deep]
+    for value in (deep, [0.5, deep, 0.0], {"x": deep}):
+        with pytest.raises(MessageError) as exc:
+            codec.decode_predict_request(codec.encode({**GOOD_REQ, field: value}))
+        assert exc.value.code == "bad_field" and exc.value.field.startswith(field)
+        assert len(exc.value.message) < 300
 
 
 def test_missing_fields_and_version_and_payload() -> None:
