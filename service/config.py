@@ -28,12 +28,15 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ffcomp.schemas.keys import is_robot_id
 from ffcomp.service.compensator import Compensator, CompensatorSettings
@@ -42,6 +45,10 @@ from ffcomp.service.learners import REGISTRY, learner_params, make
 
 PRESETS: tuple[str, ...] = ("ssl_omni", "tracked")
 DEFAULT_FLEET = "default_fleet"
+
+INPUT_LIMIT_FACTOR = 1000.0
+"""an input (v_des, a_des, extra, v_meas) beyond this many times its class's input bound is refused:
+no robot reaches it, and 1e154 or more overflows the squared error statistics to inf"""
 
 _CLASS_KEYS = ("preset", "learner", "tau", "tolerance", "history", "params", "settings")
 _SERVER_KEYS = ("queue_size", "publish_interval", "summary_interval", "max_robots")
@@ -66,6 +73,18 @@ class RobotClass:
     tau: float
     tolerance: float
     history: int
+
+    @functools.cached_property
+    def input_limits(self) -> tuple[float, ...]:
+        """Per learner input (v axes, a axes, extras): the largest magnitude accepted on the wire
+        (INPUT_LIMIT_FACTOR times the input bound); v_meas takes the v axes' limits."""
+        s = self.settings
+        bounds = np.broadcast_to(np.asarray(s.input_bounds, dtype=np.float64), (s.n_in,))
+        return tuple(float(INPUT_LIMIT_FACTOR * b) for b in bounds)
+
+    @functools.cached_property
+    def smallest_limit(self) -> float:
+        return min(self.input_limits)
 
     def make_compensator(self) -> Compensator:
         s = self.settings

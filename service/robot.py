@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ import numpy as np
 
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.compensator import Compensator
-from ffcomp.service.config import RobotClass
+from ffcomp.service.config import INPUT_LIMIT_FACTOR, RobotClass
 from ffcomp.service.errors import ConfigError
 from ffcomp.service.pairing import CommandHistory
 
@@ -144,8 +145,8 @@ class RobotSlot:
         return {
             "v": 1, "robot": self.robot, "samples": pub.n, "updates": pub.updates,
             "model_size": pub.model_size, "frozen": pub.frozen,
-            "compensating": comp.trained, "error_rms": comp.error_rms,
-            "counters": self.counters.as_dict(), "learner_summary": _jsonable(pub.learner_summary),
+            "compensating": comp.trained, "error_rms": finite_floats(comp.error_rms),
+            "counters": self.counters.as_dict(), "learner_summary": jsonable(pub.learner_summary),
             **_guard_fields(comp),
         }
 
@@ -154,11 +155,11 @@ class RobotSlot:
         s = pub.comp.summary()
         return {
             "v": 1, "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner,
-            "params": _jsonable(pub.comp.learner.params), "settings": pub.comp.settings.to_dict(),
+            "params": jsonable(pub.comp.learner.params), "settings": pub.comp.settings.to_dict(),
             "samples": pub.n, "updates": pub.updates, "model_size": pub.model_size, "frozen": pub.frozen,
             "compensating": bool(s["compensating"]),
-            "error_rms": [float(x) for x in s["error_rms"]], "counters": self.counters.as_dict(),
-            "learner_summary": _jsonable(s["learner"]),
+            "error_rms": finite_floats(s["error_rms"]), "counters": self.counters.as_dict(),
+            "learner_summary": jsonable(s["learner"]),
             **_guard_fields(pub.comp),
         }
 
@@ -167,7 +168,7 @@ class RobotSlot:
         return {
             "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner, "samples": pub.n,
             "model_size": pub.model_size, "frozen": pub.frozen,
-            "error_rms": [float(x) for x in pub.comp.summary()["error_rms"]],
+            "error_rms": finite_floats(pub.comp.summary()["error_rms"]),
         }
 
 
@@ -198,13 +199,36 @@ def state_from(cls: RobotClass, robot: str, req: dict[str, Any]) -> np.ndarray:
         parts = parts + ([0.0] * n if a is None else a)
     if s.n_extra:
         parts = parts + e
+    if max(map(abs, parts)) > cls.smallest_limit:  # one C-level pass; the slow scan only then
+        names = [("v_des", i) for i in range(n)]
+        if s.use_acc:
+            names += [("a_des", i) for i in range(n)]
+        names += [("extra", i) for i in range(s.n_extra)]
+        _check_limits(cls, robot, parts, names, req)
     return np.array(parts, dtype=np.float64)
 
 
 def check_observe(cls: RobotClass, robot: str, obs: dict[str, Any]) -> None:
     n = cls.settings.n_axes
-    if len(obs["v_meas"]) != n:
-        raise _length_error(cls, robot, "v_meas", n, len(obs["v_meas"]), obs)
+    v = obs["v_meas"]
+    if len(v) != n:
+        raise _length_error(cls, robot, "v_meas", n, len(v), obs)
+    if max(map(abs, v)) > cls.smallest_limit:
+        _check_limits(cls, robot, v, [("v_meas", i) for i in range(n)], obs)
+
+
+def _check_limits(cls: RobotClass, robot: str, values: list[float], names: list[tuple[str, int]],
+                  msg: dict[str, Any]) -> None:
+    """Refuse a finite value the robot's class cannot mean (see config.INPUT_LIMIT_FACTOR): stored,
+    it would overflow the error statistics (JSON replies and snapshots then fail) and the learner."""
+    limits = cls.input_limits
+    for x, (name, i), j in zip(values, names, range(len(values))):
+        # v_meas is compared with v_des: it takes the v axes' limits (the first n of the state)
+        lim = limits[i if name == "v_meas" else j]
+        if not -lim <= x <= lim:
+            raise MessageError("bad_field", f"field {name}[{i}] must lie within +-{lim:g} for robot {robot} "
+                               f"(class {cls.name}: {INPUT_LIMIT_FACTOR:g} x its input bound), got {x!r:.30}",
+                               field=f"{name}[{i}]", seq=msg.get("seq"))
 
 
 def _length_error(cls: RobotClass, robot: str, name: str, want: int, got: int, msg: dict[str, Any]) -> MessageError:
@@ -214,19 +238,27 @@ def _length_error(cls: RobotClass, robot: str, name: str, want: int, got: int, m
 
 def _guard_fields(comp: Compensator) -> dict[str, Any]:
     """The guard's state and the clip counters, as admin/info and the summary records carry them."""
-    return {"guard": comp.guard.summary() if comp.guard is not None else None, "clips": comp.clip_counts()}
+    guard = None if comp.guard is None else {k: finite_floats(v) for k, v in comp.guard.summary().items()}
+    return {"guard": guard, "clips": comp.clip_counts()}
 
 
-def _jsonable(obj: Any) -> Any:
+def finite_floats(values: Any) -> list[float]:
+    """A statistic as finite floats: one that overflowed (a model restored from a log written before
+    inputs were bounded can hold one) shows as the largest float, so that the reply stays JSON and
+    keeps its schema (error_rms: finite numbers) instead of failing as a whole."""
+    return [x if x - x == 0.0 else sys.float_info.max for x in map(float, values)]
+
+
+def jsonable(obj: Any) -> Any:
     """Plain JSON values: numpy arrays/scalars to lists/numbers, non-finite floats to None."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
+        return jsonable(obj.item())
     if isinstance(obj, float) and not np.isfinite(obj):
         return None
     if isinstance(obj, (bytes, bytearray)):

@@ -26,7 +26,7 @@ from ffcomp.schemas.codec import (check_observe_item, check_predict_request_item
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.config import FleetConfig
 from ffcomp.service.hooks import NullRecorder, Recorder, SnapshotHook
-from ffcomp.service.robot import Fleet, RobotSlot, check_observe, state_from
+from ffcomp.service.robot import Fleet, RobotSlot, check_observe, jsonable, state_from
 from ffcomp.service.timing import GcPauses, Tally
 from ffcomp.service.worker import LearningWorker
 
@@ -39,6 +39,15 @@ ENC_JSON = zenoh.Encoding(keys.ENC_JSON)
 
 def _internal(what: str, exc: Exception) -> MessageError:
     return MessageError("internal", f"{what} failed: {type(exc).__name__}: {exc}"[:300])
+
+
+def _json(msg: dict[str, Any]) -> bytes:
+    """JSON bytes of an admin/fleet/stats reply; a non-finite number in it becomes null rather than
+    turning the whole reply into an "internal" error."""
+    try:
+        return encode_json(msg)
+    except ValueError:
+        return encode_json(jsonable(msg))
 
 
 def default_server_id() -> str:
@@ -362,7 +371,7 @@ class Server:
             if op not in keys.ADMIN_OPS:
                 raise MessageError("unknown_op", f"unknown admin op {op!r}; known: {', '.join(keys.ADMIN_OPS)}")
             reply = self._admin(robot, op)
-            query.reply(key, encode_json(reply), encoding=ENC_JSON)
+            query.reply(key, _json(reply), encoding=ENC_JSON)
         except MessageError as err:
             slot = self.fleet.get(robot) if robot is not None else None
             if slot is not None:
@@ -397,7 +406,7 @@ class Server:
     def _on_fleet(self, query: Any) -> None:
         try:
             robots = [slot.fleet_entry() for slot in sorted(self.fleet.slots(), key=lambda s: s.robot)]
-            query.reply(str(query.key_expr), encode_json({"v": 1, "server": self.server_id, "robots": robots}),
+            query.reply(str(query.key_expr), _json({"v": 1, "server": self.server_id, "robots": robots}),
                         encoding=ENC_JSON)
         except Exception as exc:
             log.exception("fleet failed")
@@ -422,7 +431,7 @@ class Server:
 
     def _on_stats(self, query: Any) -> None:
         try:
-            query.reply(str(query.key_expr), encode_json(self.stats()), encoding=ENC_JSON)
+            query.reply(str(query.key_expr), _json(self.stats()), encoding=ENC_JSON)
         except Exception as exc:
             log.exception("stats failed")
             self._reply_err(query, encode_json(error_reply("internal", f"{type(exc).__name__}: {exc}"[:300])), ENC_JSON)

@@ -1,0 +1,133 @@
+"""Issue #16: messages an outsider can build from the schemas alone, sent to a real `ffcomp serve`.
+
+Each one must get a clear error naming the problem (a reply, or an ErrorReply on an errors key
+for puts), leave every model as it was, and leave the server serving every other endpoint.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from conftest import open_client
+from ffcomp.schemas import codec
+from ffcomp.schemas.checks import validate
+from ffcomp.service.config import load_fleet
+from ffcomp.service.robot import RobotSlot
+from test_server import TIMEOUT, Raw, model_state, run_disturbed_loop
+
+
+@pytest.fixture(scope="module")
+def raw(server):
+    s = open_client(server.port)
+    try:
+        yield Raw(s)
+    finally:
+        s.close()
+
+
+class Errors:
+    """Collects the ErrorReplies published on one key expression."""
+
+    def __init__(self, session: Any, key: str) -> None:
+        self.got: list[tuple[str, dict]] = []
+        self._cond = threading.Condition()
+        self._sub = session.declare_subscriber(key, self._on)
+        time.sleep(0.2)  # the subscription must reach the server before the puts (no event for that)
+
+    def _on(self, sample: Any) -> None:
+        with self._cond:
+            self.got.append((str(sample.key_expr), codec.decode_error_reply(sample.payload.to_bytes())))
+            self._cond.notify_all()
+
+    def wait(self, n: int, timeout: float = TIMEOUT) -> list[tuple[str, dict]]:
+        with self._cond:
+            assert self._cond.wait_for(lambda: len(self.got) >= n, timeout), self.got
+            return list(self.got)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def _fleet(raw: Raw) -> dict:
+    ok, body, enc = raw.query("ffcomp/fleet")
+    assert ok, body
+    return codec.decode_json("fleet_listing", body)
+
+
+# --------------------------------------------------------------------------- B1: huge finite values
+def test_huge_finite_inputs_are_refused_and_stored_nowhere(raw) -> None:
+    robot = "bat-huge"  # class "fast" (tests/data/fleets/test_fleet.toml): input bounds 2, 2, 10, 3, 3, 50
+    run_disturbed_loop(raw, robot, 40, t0=0.0, gain=np.array([0.8, 0.8, 0.8]), offset=np.zeros(3))
+    raw.wait_info(robot, lambda i: i["samples"] == 30)
+    before = model_state(raw, robot)
+    # a predict at t = 100 that a measurement at 100.1 would pair with (on the old code it did)
+    raw.predict(robot, 100.0, 500, [0.5, 0.0, 0.0])
+    for field, value in (("v_des", [1e200, 0.0, 0.0]), ("v_des", [0.0, 0.0, -1e154]), ("a_des", [0.0, 3001.0, 0.0])):
+        req = {"v": 1, "t": 100.0, "seq": 501, "v_des": [0.1, 0.0, 0.0], field: value}
+        ok, err = raw.predict_raw(robot, codec.encode(req))
+        i = next(k for k, x in enumerate(value) if x)
+        assert not ok and err["code"] == "bad_field" and f"{field}[{i}]" in err["message"], err
+        assert "class fast" in err["message"] and err["seq"] == 501
+    errors = Errors(raw.s, f"ffcomp/robot/{robot}/errors")
+    try:
+        raw.observe(robot, 100.1, [1e200, 0.0, 0.0], seq=500)
+        raw.observe(robot, 100.1, [0.0, 2001.0, 0.0])
+        got = errors.wait(2)
+    finally:
+        errors.close()
+    assert [e["code"] for _, e in got] == ["bad_field", "bad_field"]
+    assert "v_meas[0]" in got[0][1]["message"] and got[0][1]["seq"] == 500 and "v_meas[1]" in got[1][1]["message"]
+    # nothing stored: the model is as it was, and fleet and info answer (they said "internal" before)
+    after = raw.info(robot)
+    assert {k: v for k, v in after.items() if k not in ("counters", "recorder")} == before
+    assert after["counters"]["paired"] == 30
+    entry = {r["robot"]: r for r in _fleet(raw)["robots"]}[robot]
+    assert entry["samples"] == 30 and all(np.isfinite(entry["error_rms"]))
+    # within the limit (1000 x the bound) is still taken
+    raw.observe(robot, 100.1, [1999.0, 0.0, 0.0], seq=500)
+    raw.wait_info(robot, lambda i: i["samples"] == 31)
+    assert _fleet(raw)
+
+
+def test_an_overflowed_statistic_never_breaks_json_replies() -> None:
+    """A model that holds an overflowed error statistic (rebuilt from a log written before inputs
+    were bounded: the compensator itself takes any finite value) still lists and reports."""
+    fleet = load_fleet(None)
+    slot = RobotSlot("r-old", fleet.class_for("r-old"))
+    state = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+    with np.errstate(over="ignore"):
+        slot.working.learn(state, np.zeros(3), np.array([1e200, 0.0, 0.0]))
+    assert not np.isfinite(slot.working.error_rms[0])
+    slot.n = 1
+    slot.publish()
+    entry = slot.fleet_entry()
+    validate("fleet_listing", json.loads(codec.encode_json({"v": 1, "server": "s", "robots": [entry]})))
+    info = slot.info_message()
+    validate("admin_info", json.loads(codec.encode_json(info)))
+    assert entry["error_rms"][0] == info["error_rms"][0] > 1e307
+    validate("summary", json.loads(codec.encode_json(slot.summary_message())))
+
+
+# --------------------------------------------------------------------------- B2, B3: through the server
+def _deep(levels: int) -> list:
+    v: list = [0.0]
+    for _ in range(levels):
+        v = [v]
+    return v
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"seq": 1e308}, "seq"), ({"seq": 2.0**64}, "seq"), ({"seq": 2**63}, "seq"),
+    ({"v_des": _deep(1000)}, "v_des"), ({"a_des": [0.0, _deep(900), 0.0]}, "a_des[1]"),
+])
+def test_seq_beyond_int64_and_deep_nesting_are_bad_field(raw, change: dict, field: str) -> None:
+    robot = "bat-wire"
+    raw.predict(robot, 1.0, 1, [0.1, 0.0, 0.0])
+    ok, err = raw.predict_raw(robot, codec.encode({"v": 1, "t": 2.0, "seq": 2, "v_des": [0.1, 0.0, 0.0], **change}))
+    assert not ok and err["code"] == "bad_field" and f"field {field}" in err["message"], err
+    assert raw.predict(robot, 3.0, 3, [0.1, 0.0, 0.0])["seq"] == 3  # still serving
