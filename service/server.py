@@ -88,6 +88,7 @@ class Server:
         self._started_ns = 0
         self._stopped = False
         self._robot_of_key: dict[str, str] = {}  # valid predict/observe key -> robot id (parse once)
+        self._stats_key = f"{keys.server_token_key(self.server_id, self.prefix)}/stats"
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, warm_up: bool = True) -> "Server":
@@ -105,7 +106,7 @@ class Server:
             s.declare_subscriber(keys.batch_observe_key(p), self._on_observe_batch),
             s.declare_queryable(keys.admin_wildcard(p), self._on_admin),
             s.declare_queryable(keys.fleet_key(p), self._on_fleet),
-            s.declare_queryable(f"{keys.server_token_key(self.server_id, p)}/stats", self._on_stats),
+            s.declare_queryable(self._stats_key, self._on_stats),
         ]
         self._event("start", f"server {self.server_id} started", {
             "server": self.server_id, "prefix": p, "pid": os.getpid(), "zid": str(s.zid()),
@@ -235,7 +236,9 @@ class Server:
             raw = payload.to_bytes() if payload is not None else None
             req = decode_predict_request(raw)
             slot, state, delta_v, reply = self._predict(robot, req)
-            query.reply(key, reply, encoding=ENC_MSGPACK)
+            # every reply on its own concrete key: a query on a wildcard (ffcomp/**) gets one reply
+            # per endpoint, which consolidation would otherwise merge as "the same key"
+            query.reply(f"{self.prefix}/robot/{robot}/predict", reply, encoding=ENC_MSGPACK)
             self._remember(slot, req, state, delta_v)
             if self._recording:
                 # the wire bytes as they were: the recorder need not encode them again
@@ -273,7 +276,7 @@ class Server:
                     log.exception("batch predict for %s failed", robot)
                     answers.append((robot, self._refused(robot, _internal("predict", exc))))
             reply = encode_predict_batch_reply(answers)
-            query.reply(str(query.key_expr), reply, encoding=ENC_MSGPACK)
+            query.reply(keys.batch_predict_key(self.prefix), reply, encoding=ENC_MSGPACK)
             for slot, req, state, delta_v in done:
                 self._remember(slot, req, state, delta_v)
             if self._recording:  # the batch as it was on the wire, once (its items name the robots)
@@ -371,7 +374,7 @@ class Server:
             if op not in keys.ADMIN_OPS:
                 raise MessageError("unknown_op", f"unknown admin op {op!r}; known: {', '.join(keys.ADMIN_OPS)}")
             reply = self._admin(robot, op)
-            query.reply(key, _json(reply), encoding=ENC_JSON)
+            query.reply(keys.admin_key(robot, op, self.prefix), _json(reply), encoding=ENC_JSON)
         except MessageError as err:
             slot = self.fleet.get(robot) if robot is not None else None
             if slot is not None:
@@ -406,7 +409,7 @@ class Server:
     def _on_fleet(self, query: Any) -> None:
         try:
             robots = [slot.fleet_entry() for slot in sorted(self.fleet.slots(), key=lambda s: s.robot)]
-            query.reply(str(query.key_expr), _json({"v": 1, "server": self.server_id, "robots": robots}),
+            query.reply(keys.fleet_key(self.prefix), _json({"v": 1, "server": self.server_id, "robots": robots}),
                         encoding=ENC_JSON)
         except Exception as exc:
             log.exception("fleet failed")
@@ -431,7 +434,7 @@ class Server:
 
     def _on_stats(self, query: Any) -> None:
         try:
-            query.reply(str(query.key_expr), _json(self.stats()), encoding=ENC_JSON)
+            query.reply(self._stats_key, _json(self.stats()), encoding=ENC_JSON)
         except Exception as exc:
             log.exception("stats failed")
             self._reply_err(query, encode_json(error_reply("internal", f"{type(exc).__name__}: {exc}"[:300])), ENC_JSON)

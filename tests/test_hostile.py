@@ -131,3 +131,29 @@ def test_seq_beyond_int64_and_deep_nesting_are_bad_field(raw, change: dict, fiel
     ok, err = raw.predict_raw(robot, codec.encode({"v": 1, "t": 2.0, "seq": 2, "v_des": [0.1, 0.0, 0.0], **change}))
     assert not ok and err["code"] == "bad_field" and f"field {field}" in err["message"], err
     assert raw.predict(robot, 3.0, 3, [0.1, 0.0, 0.0])["seq"] == 3  # still serving
+
+
+# --------------------------------------------------------------------------- B4: replies on their own keys
+def test_every_reply_goes_out_on_its_own_concrete_key(raw) -> None:
+    """Replies used to carry the query's key: `get ffcomp/**` then held fleet and stats under one key
+    and consolidation kept one of them at random."""
+    robot = "bat-keys"
+    raw.predict(robot, 1.0, 1, [0.1, 0.0, 0.0])
+    for _ in range(3):
+        replies = list(raw.s.get("ffcomp/**", timeout=TIMEOUT))
+        ok_keys = sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+        assert "ffcomp/fleet" in ok_keys, ok_keys
+        assert any(k.startswith("ffcomp/server/") and k.endswith("/stats") for k in ok_keys), ok_keys
+        assert not any("*" in k for k in ok_keys), ok_keys
+    # a predict asked on a wildcard answers on the robot's predict key; an admin op is never a wildcard
+    req = codec.encode_predict_request(2.0, 2, [0.1, 0.0, 0.0])
+    replies = list(raw.s.get(f"ffcomp/robot/{robot}/*", payload=req, timeout=TIMEOUT))
+    ok = [r.ok for r in replies if r.ok is not None]
+    assert [str(s.key_expr) for s in ok] == [f"ffcomp/robot/{robot}/predict"], replies
+    assert codec.decode_predict_reply(ok[0].payload.to_bytes())["seq"] == 2
+    errs = [codec.decode_error_reply(r.err.payload.to_bytes()) for r in replies if r.err is not None]
+    assert [e["code"] for e in errs] == ["unknown_op"], errs
+    for key in (f"ffcomp/robot/{robot}/admin/info", "ffcomp/batch/predict"):
+        payload = None if "admin" in key else codec.encode_predict_batch_request([(robot, req)])
+        replies = list(raw.s.get(key, payload=payload, timeout=TIMEOUT))
+        assert [str(r.ok.key_expr) for r in replies] == [key]
