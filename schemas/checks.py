@@ -331,6 +331,19 @@ def robot_map(x: Any, path: str) -> None:
             fail(f"{path}.{rid}", "must be a map", item)
 
 
+def item_map(x: Any, path: str) -> None:
+    """The envelope of an ObserveBatch: 1..MAX_BATCH string keys. Both the keys (robot ids) and the
+    items are checked one by one by the server, so that one bad robot is refused alone (a put has
+    no reply to carry a per-robot answer; the errors keys do)."""
+    if type(x) is not dict:
+        fail(path, "must be a map of robot id to message", x)
+    if not 1 <= len(x) <= MAX_BATCH:
+        fail(path, f"must name 1 to {MAX_BATCH} robots", f"{len(x)} robots")
+    for rid in x:
+        if type(rid) is not str:
+            fail(f"{path} key", "must be a string", rid)
+
+
 VALIDATORS: dict[str, Callable[[Any], None]] = {
     "predict_request": check_predict_request,
     "predict_reply": message(
@@ -388,7 +401,7 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
     "event": message({"event": event_name}, {"message": string, "detail": open_object}),
     "predict_batch_request": message({"requests": robot_map}),
     "predict_batch_reply": message({"replies": robot_map}),
-    "observe_batch": message({"observations": robot_map}),
+    "observe_batch": message({"observations": item_map}),
 }
 
 

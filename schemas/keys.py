@@ -2,7 +2,9 @@
 
     <prefix>/robot/<id>/predict        queryable   PredictRequest -> PredictReply | ErrorReply
     <prefix>/robot/<id>/observe        subscriber  Observe
-    <prefix>/robot/<id>/errors         publisher   ErrorReply for a malformed Observe
+    <prefix>/robot/<id>/errors         publisher   ErrorReply for a malformed Observe (or ObserveBatch item)
+    <prefix>/errors                    publisher   ErrorReply for an observe that names no valid robot: a bad
+                                                   id in an ObserveBatch or an observe key, a bad envelope
     <prefix>/robot/<id>/admin/<op>     queryable   JSON AdminInfo | AdminAck | AdminConfig
     <prefix>/fleet                     queryable   JSON FleetListing
     <prefix>/batch/predict             queryable   PredictBatchRequest -> PredictBatchReply | ErrorReply
@@ -64,6 +66,11 @@ def observe_key(robot: str, prefix: str = DEFAULT_PREFIX) -> str:
 
 def errors_key(robot: str, prefix: str = DEFAULT_PREFIX) -> str:
     return robot_key(robot, "errors", prefix)
+
+
+def global_errors_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """Where errors go that cannot be addressed to a robot (its id is not valid, or there is none)."""
+    return f"{prefix}/errors"
 
 
 def admin_key(robot: str, op: str, prefix: str = DEFAULT_PREFIX) -> str:
@@ -130,7 +137,7 @@ def split_robot_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
 __all__ = [
     "DEFAULT_PREFIX", "ROBOT_ID_PATTERN", "ADMIN_OPS", "ENC_MSGPACK", "ENC_JSON",
     "is_robot_id", "check_robot_id", "check_prefix", "check_server_id",
-    "robot_key", "predict_key", "observe_key", "errors_key", "admin_key", "fleet_key", "server_token_key",
+    "robot_key", "predict_key", "observe_key", "errors_key", "global_errors_key", "admin_key", "fleet_key", "server_token_key",
     "batch_predict_key", "batch_observe_key",
     "predict_wildcard", "observe_wildcard", "admin_wildcard", "errors_wildcard", "server_wildcard",
     "split_robot_key",

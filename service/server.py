@@ -336,11 +336,21 @@ class Server:
             items = decode_observe_batch(raw)
             if self._recording:  # the batch as it was on the wire, once (a bad item in it is reported below)
                 self.recorder.record("observe_batch", None, raw, time.time_ns())
+            bad_ids: list[str] = []
             for robot, item in items.items():
+                if not keys.is_robot_id(robot):  # refused alone: the other robots still learn
+                    bad_ids.append(robot)
+                    continue
                 try:
                     self._observe(robot, check_observe_item(robot, item), None)
                 except Exception as exc:  # this robot's measurement only; the others go on
                     self._observe_failed(robot, exc)
+            if bad_ids:  # one error for them all: a put cannot make the server publish 64
+                shown = ", ".join(repr(r)[:40] for r in bad_ids[:8]) + (", ..." if len(bad_ids) > 8 else "")
+                self._observe_failed(None, MessageError(
+                    "bad_robot_id", f"observe batch: {len(bad_ids)} robot id(s) not matching "
+                    f"{keys.ROBOT_ID_PATTERN} refused ({shown}); the other robots' measurements were taken",
+                    field=f"observations.{bad_ids[0][:64]}"))
         except Exception as exc:  # the envelope: no robot to address the error to
             self._observe_failed(None, exc)
         finally:
@@ -356,11 +366,13 @@ class Server:
         self._publish_error(robot, err)
 
     def _publish_error(self, robot: str | None, err: MessageError) -> None:
-        """Puts cannot be answered: a malformed Observe is reported on <prefix>/robot/<id>/errors."""
-        if robot is None or self.session is None:
-            return  # no valid robot id: nowhere to address it; counted and recorded
+        """Puts cannot be answered: a malformed Observe is reported on <prefix>/robot/<id>/errors,
+        or on <prefix>/errors when it names no valid robot (schemas/keys.py)."""
+        if self.session is None:
+            return
+        key = keys.errors_key(robot, self.prefix) if robot is not None else keys.global_errors_key(self.prefix)
         try:
-            self.session.put(keys.errors_key(robot, self.prefix), encode(error_of(err)), encoding=ENC_MSGPACK)
+            self.session.put(key, encode(error_of(err)), encoding=ENC_MSGPACK)
         except Exception:
             log.exception("publishing an error for %s failed", robot)
 

@@ -157,3 +157,34 @@ def test_every_reply_goes_out_on_its_own_concrete_key(raw) -> None:
         payload = None if "admin" in key else codec.encode_predict_batch_request([(robot, req)])
         replies = list(raw.s.get(key, payload=payload, timeout=TIMEOUT))
         assert [str(r.ok.key_expr) for r in replies] == [key]
+
+
+# --------------------------------------------------------------------------- B5: a bad item of a batch alone
+def test_a_bad_robot_id_in_an_observe_batch_is_refused_alone_and_reported(raw) -> None:
+    good, other = "bat-b5-a", "bat-b5-b"
+    for robot in (good, other):
+        raw.predict(robot, 10.0, 1, [0.5, 0.0, 0.0])
+    obs = codec.encode_observe(10.1, [0.4, 0.0, 0.0])
+    glob = Errors(raw.s, "ffcomp/errors")
+    mine = Errors(raw.s, f"ffcomp/robot/{other}/errors")
+    try:
+        raw.s.put("ffcomp/batch/observe", codec.encode_observe_batch([
+            (good, obs), ("bad.id!", obs), (other, codec.encode({"v": 1, "t": 10.1, "v_meas": [0.4]})),
+            ("x" * 65, obs)]))
+        (key, err), = glob.wait(1)
+        assert key == "ffcomp/errors" and err["code"] == "bad_robot_id", err
+        assert "'bad.id!'" in err["message"] and "2 robot id(s)" in err["message"], err
+        (key, err), = mine.wait(1)  # the good id with a bad item: on its own errors key
+        assert key == f"ffcomp/robot/{other}/errors" and err["code"] == "bad_field" and "v_meas" in err["message"]
+        # the good robot learned its measurement (the whole batch was dropped before)
+        info = raw.wait_info(good, lambda i: i["samples"] == 1)
+        assert info["counters"]["paired"] == 1 and info["error_rms"] == pytest.approx([0.1, 0.0, 0.0])
+        # errors that name no robot at all now reach <prefix>/errors too
+        raw.s.put("ffcomp/batch/observe", b"\x00not a batch")
+        raw.s.put("ffcomp/robot/no.dots/observe", obs)
+        got = glob.wait(3)
+        assert [e["code"] for _, e in got[1:]] == ["bad_payload", "bad_robot_id"], got
+    finally:
+        glob.close()
+        mine.close()
+    assert raw.info(other)["samples"] == 0
