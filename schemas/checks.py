@@ -383,7 +383,8 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
                 "robot": robot_id, "class": string, "learner": string, "samples": count,
                 "model_size": count, "frozen": boolean, "error_rms": error_rms,
             })),
-        }
+        },
+        {"total": count, "offset": count, "limit": count},
     ),
     "sample": message(
         {

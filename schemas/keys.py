@@ -6,7 +6,8 @@
     <prefix>/errors                    publisher   ErrorReply for an observe that names no valid robot: a bad
                                                    id in an ObserveBatch or an observe key, a bad envelope
     <prefix>/robot/<id>/admin/<op>     queryable   JSON AdminInfo | AdminAck | AdminConfig
-    <prefix>/fleet                     queryable   JSON FleetListing
+    <prefix>/fleet                     queryable   JSON FleetListing, sorted by robot id; selector parameters
+                                                   offset, limit page it (<prefix>/fleet?offset=200;limit=100)
     <prefix>/batch/predict             queryable   PredictBatchRequest -> PredictBatchReply | ErrorReply
     <prefix>/batch/observe             subscriber  ObserveBatch
     <prefix>/server/<server-id>        liveliness token

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ffcomp.schemas.codec import encode_json
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.compensator import Compensator
 from ffcomp.service.config import INPUT_LIMIT_FACTOR, RobotClass
@@ -45,6 +46,10 @@ class PublishedModel:
     version: int
     learner_summary: dict[str, Any]
     """Learner.summary() as of at most SUMMARY_REFRESH ago (model_size itself is exact)"""
+    fleet_entry: dict[str, Any]
+    """this robot's FleetListing entry (never mutated)"""
+    fleet_json: bytes
+    """fleet_entry as JSON: a listing joins these, so it costs no learner work on the query path"""
 
 
 def private_copy(comp: Compensator) -> Compensator:
@@ -121,9 +126,16 @@ class RobotSlot:
             self._learner_summary = comp.learner.summary()  # kept (never mutated) for summary_message
             self._summary_time = now
         self._version += 1
+        # Built here, on the learning thread: at 1000 robots a listing that called summary() per
+        # robot held the GIL for ~0.4 s per query (bench/fleet_listing.py), stalling predicts.
+        entry = {
+            "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner, "samples": self.n,
+            "model_size": self._model_size, "frozen": comp.frozen, "error_rms": finite_floats(comp.error_rms),
+        }
         return PublishedModel(comp=comp, n=self.n, updates=comp.learner_samples, model_size=self._model_size,
                               frozen=comp.frozen, taken_ns=time.time_ns(), version=self._version,
-                              learner_summary=self._learner_summary)
+                              learner_summary=self._learner_summary, fleet_entry=entry,
+                              fleet_json=encode_json(entry))
 
     def publish(self) -> PublishedModel:
         """Worker only: replace the published model by a fresh copy of the working one."""
@@ -164,12 +176,8 @@ class RobotSlot:
         }
 
     def fleet_entry(self) -> dict[str, Any]:
-        pub = self.published
-        return {
-            "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner, "samples": pub.n,
-            "model_size": pub.model_size, "frozen": pub.frozen,
-            "error_rms": finite_floats(pub.comp.summary()["error_rms"]),
-        }
+        """The FleetListing entry of the published model (kept at publication)."""
+        return dict(self.published.fleet_entry)
 
 
 def state_from(cls: RobotClass, robot: str, req: dict[str, Any]) -> np.ndarray:
@@ -273,6 +281,7 @@ class Fleet:
         self.config = config
         self._robots: dict[str, RobotSlot] = {}
         self._lock = threading.Lock()  # only robot creation takes it; lookups are a dict read
+        self._sorted: tuple[dict[str, RobotSlot], list[RobotSlot]] | None = None
 
     def get(self, robot: str) -> RobotSlot | None:
         return self._robots.get(robot)
@@ -315,6 +324,15 @@ class Fleet:
 
     def slots(self) -> list[RobotSlot]:
         return list(self._robots.values())
+
+    def sorted_slots(self) -> list[RobotSlot]:
+        """The robots by id (for paged listings); sorted once per change of the robot set. The
+        cache names the dict it was sorted from, so a robot created meanwhile is never missed."""
+        robots = self._robots
+        cached = self._sorted
+        if cached is None or cached[0] is not robots:
+            cached = self._sorted = (robots, sorted(robots.values(), key=lambda s: s.robot))
+        return cached[1]
 
     def __len__(self) -> int:
         return len(self._robots)

@@ -50,6 +50,23 @@ def _json(msg: dict[str, Any]) -> bytes:
         return encode_json(jsonable(msg))
 
 
+FLEET_PARAMETERS = ("offset", "limit")
+
+
+def _fleet_page(parameters: Any) -> tuple[int, int | None]:
+    """(offset, limit) from the selector's parameters, e.g. ``ffcomp/fleet?offset=200;limit=100``."""
+    values: dict[str, int] = {}
+    for name, value in parameters:
+        if name not in FLEET_PARAMETERS:
+            raise MessageError("bad_field", f"unknown fleet parameter {name!r:.40}; known: {', '.join(FLEET_PARAMETERS)}",
+                               field=name[:64])
+        if not (value.isascii() and value.isdigit() and len(value) <= 9):
+            raise MessageError("bad_field", f"fleet parameter {name} must be an integer in 0..999999999, "
+                               f"got {value!r:.40}", field=name)
+        values[name] = int(value)
+    return values.get("offset", 0), values.get("limit")
+
+
 def default_server_id() -> str:
     host = "".join(c if c.isalnum() or c in "_-" else "-" for c in socket.gethostname())[:40] or "host"
     return f"{host}-{os.getpid()}"
@@ -418,11 +435,22 @@ class Server:
         log.info("admin %s %s", op, robot)
         return {"v": 1, "robot": robot, "op": op, "ok": True}
 
+    def fleet_listing(self, offset: int = 0, limit: int | None = None) -> bytes:
+        """The FleetListing JSON of robots [offset, offset + limit) by id (all from offset if limit
+        is None). It joins the entries kept at each publication: no learner work, whatever the fleet."""
+        slots = self.fleet.sorted_slots()
+        page = slots[offset:] if limit is None else slots[offset:offset + limit]
+        head = {"v": 1, "server": self.server_id, "total": len(slots), "offset": offset}
+        if limit is not None:
+            head["limit"] = limit
+        return b"".join((encode_json(head)[:-1], b',"robots":[', b",".join(s.published.fleet_json for s in page), b"]}"))
+
     def _on_fleet(self, query: Any) -> None:
         try:
-            robots = [slot.fleet_entry() for slot in sorted(self.fleet.slots(), key=lambda s: s.robot)]
-            query.reply(keys.fleet_key(self.prefix), _json({"v": 1, "server": self.server_id, "robots": robots}),
-                        encoding=ENC_JSON)
+            offset, limit = _fleet_page(query.parameters)
+            query.reply(keys.fleet_key(self.prefix), self.fleet_listing(offset, limit), encoding=ENC_JSON)
+        except MessageError as err:
+            self._reply_err(query, encode_json(error_of(err)), ENC_JSON)
         except Exception as exc:
             log.exception("fleet failed")
             self._reply_err(query, encode_json(error_reply("internal", f"{type(exc).__name__}: {exc}"[:300])), ENC_JSON)

@@ -188,3 +188,55 @@ def test_a_bad_robot_id_in_an_observe_batch_is_refused_alone_and_reported(raw) -
         glob.close()
         mine.close()
     assert raw.info(other)["samples"] == 0
+
+
+# --------------------------------------------------------------------------- B7: listing costs no learner work
+def test_fleet_listing_joins_entries_kept_at_publication() -> None:
+    """A listing called Learner.summary() per robot (LWPR walks every receptive field): ~0.4 s of
+    GIL per query at 1000 robots (bench/fleet_listing.py). Now it joins what publication kept."""
+    from ffcomp.service.server import Server
+
+    server = Server(load_fleet(None), None, server_id="list-test")  # never started: no Zenoh needed
+    rng = np.random.default_rng(3)
+    for i in (2, 0, 1):
+        slot, _ = server.fleet.get_or_create(f"r{i}")
+        for _ in range(30):
+            state = rng.uniform(-1, 1, 6)
+            slot.working.learn(state, np.zeros(3), state[:3] * 0.8)
+            slot.n += 1
+        slot.publish()
+    calls: list[str] = []
+    for slot in server.fleet.slots():  # count summary() calls on the models a listing can reach
+        for comp in (slot.published.comp, slot.working):
+            real = comp.learner.summary
+            comp.learner.summary = lambda real=real, r=slot.robot: calls.append(r) or real()
+    full = validate("fleet_listing", json.loads(server.fleet_listing()))
+    assert calls == []
+    assert [r["robot"] for r in full["robots"]] == ["r0", "r1", "r2"] and full["total"] == 3
+    assert all(r["samples"] == 30 and r["model_size"] > 0 for r in full["robots"])
+    want = server.fleet.get("r1").published.comp.error_rms
+    assert full["robots"][1]["error_rms"] == want
+    page = validate("fleet_listing", json.loads(server.fleet_listing(1, 1)))
+    assert page["robots"] == full["robots"][1:2] and (page["offset"], page["limit"], page["total"]) == (1, 1, 3)
+    assert json.loads(server.fleet_listing(5, 10))["robots"] == []
+    slot, _ = server.fleet.get_or_create("r00")  # a robot created after a listing is in the next one
+    assert [r["robot"] for r in json.loads(server.fleet_listing())["robots"]] == ["r0", "r00", "r1", "r2"]
+
+
+def test_fleet_pages_through_the_server(raw) -> None:
+    for i in range(5):
+        raw.predict(f"bat-page-{i}", 1.0, 1, [0.1, 0.0, 0.0])
+    full = _fleet(raw)
+    ids = [r["robot"] for r in full["robots"]]
+    assert ids == sorted(ids) and full["total"] == len(ids) >= 5
+    pages: list[str] = []
+    for offset in range(0, len(ids) + 2, 2):
+        ok, body, _ = raw.query(f"ffcomp/fleet?offset={offset};limit=2")
+        listing = codec.decode_json("fleet_listing", body)
+        assert ok and listing["offset"] == offset and listing["limit"] == 2
+        pages += [r["robot"] for r in listing["robots"]]
+    assert pages == ids
+    for selector, name in (("limit=-1", "limit"), ("limit=x", "limit"), ("page=2", "page"), ("offset=1e3", "offset")):
+        ok, body, enc = raw.query(f"ffcomp/fleet?{selector}")
+        err = codec.decode_json("error_reply", body)
+        assert not ok and enc.startswith("application/json") and err["code"] == "bad_field" and name in err["message"]

@@ -68,7 +68,7 @@ VALID = {
                              optional={"history": st.integers(1, 10**6)})}),
     "fleet_listing": msg({"server": text, "robots": st.lists(st.fixed_dictionaries({
         "robot": robot_id, "class": text, "learner": text, "samples": count, "model_size": count,
-        "frozen": boolean, "error_rms": rms}), max_size=3)}),
+        "frozen": boolean, "error_rms": rms}), max_size=3)}, {"total": count, "offset": count, "limit": count}),
     "sample": msg({"n": st.integers(1, 2**40), "t_cmd": finite, "t_meas": finite, "seq": count,
                    "state": vec(1, 192), "delta_v": axes, "v_meas": axes, "label": axes, "error": axes,
                    "learned": boolean}),
