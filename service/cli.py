@@ -71,7 +71,7 @@ def serve_main(argv: list[str]) -> int:
         return 2
 
     from ffcomp.service.recording.persistence import Persistence
-    from ffcomp.service.server import Server, default_server_id
+    from ffcomp.service.server import default_server_id
 
     server_id = args.server_id or default_server_id()
     try:
@@ -79,6 +79,40 @@ def serve_main(argv: list[str]) -> int:
     except (ValueError, OSError) as exc:
         print(f"ffcomp serve: {exc}", file=sys.stderr)
         return 2
+    locks = _lock_directories(persist.opts.log_dir, persist.opts.snapshot_dir)
+    if locks is None:
+        return 1
+    try:
+        return _serve(args, fleet, zconf, server_id, persist)
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def _lock_directories(*dirs: Any) -> list[Any] | None:
+    """Lock every directory this server writes (service/datalock.py); None (after saying why on
+    stderr) if another server holds one."""
+    from ffcomp.service.datalock import DirectoryLock
+
+    locks: list[Any] = []
+    seen: set[Any] = set()
+    try:
+        for d in dirs:
+            if d is None or d.resolve() in seen:
+                continue
+            seen.add(d.resolve())
+            locks.append(DirectoryLock(d).acquire())
+    except OSError as exc:  # DirectoryInUse, or the directory cannot be created
+        print(f"ffcomp serve: {exc}", file=sys.stderr)
+        for lock in locks:
+            lock.release()
+        return None
+    return locks
+
+
+def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, persist: Any) -> int:
+    from ffcomp.service.server import Server
+
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -240,3 +240,43 @@ def test_fleet_pages_through_the_server(raw) -> None:
         ok, body, enc = raw.query(f"ffcomp/fleet?{selector}")
         err = codec.decode_json("error_reply", body)
         assert not ok and enc.startswith("application/json") and err["code"] == "bad_field" and name in err["message"]
+
+
+# --------------------------------------------------------------------------- one server per data directory
+def _serve_briefly(*args: str, timeout: float = 60.0) -> tuple[int | None, str]:
+    """Run `ffcomp serve ARGS` until it exits (at most ``timeout``; then it is killed by its PID and
+    the code is None): (exit code, stderr)."""
+    import subprocess
+    import sys
+
+    from conftest import REPO, free_port
+
+    proc = subprocess.Popen([sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=str(REPO))
+    try:
+        _, err = proc.communicate(timeout=timeout)
+        return proc.returncode, err
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate(timeout=10)
+        return None, err
+
+
+def test_a_second_server_on_the_same_data_directory_refuses_to_start(server_factory, tmp_path) -> None:
+    from conftest import TEST_FLEET
+
+    data = tmp_path / "data"
+    first = server_factory("--fleet", str(TEST_FLEET), env={"FFCOMP_DATA": str(data)})
+    code, err = _serve_briefly("--fleet", str(TEST_FLEET), "--data", str(data))
+    assert code == 1, err[-2000:]
+    assert f"{data / 'logs'} is in use by another ffcomp server (pid {first.pid})" in err, err
+    assert first.alive()
+    # only the log directory shared (--snapshot-dir elsewhere): refused as well
+    code, err = _serve_briefly("--fleet", str(TEST_FLEET), "--record", str(data / "logs"),
+                               "--snapshot-dir", str(tmp_path / "snaps"))
+    assert code == 1 and "in use" in err, err[-2000:]
+    # kill -9 leaves the lock file behind, not the lock: a new server starts at once on the same directory
+    first.kill()
+    third = server_factory("--fleet", str(TEST_FLEET), env={"FFCOMP_DATA": str(data)})
+    assert third.alive() and (data / "logs" / ".ffcomp.lock").read_text().strip() == str(third.pid)
+    assert third.stop() == 0
