@@ -5,6 +5,10 @@
     publish_interval = 0.05        # s; how stale the model that predict reads may be, at most
     summary_interval = 1.0         # s; period of per-robot model summaries sent to the recorder
     max_robots = 1000              # robots held at most; contact from more is refused ("overloaded")
+    evict_idle_s = 30.0            # at the cap, a robot that never paired a sample and has been silent
+                                   # this long makes room for a new one (the longest silent first)
+    new_robots_per_s = 50.0        # new robot ids admitted per second over all senders (0: no limit)
+    new_robots_burst = 200         # ... and at most this many at once
 
     [classes.ssl]
     preset = "ssl_omni"            # optional: start from a shipped preset (service/presets/*.toml)
@@ -19,6 +23,8 @@
 
     [robots]
     default = "ssl"                # class of ids that match no pattern
+    admit = "any"                  # "listed": only ids that match a pattern are admitted (exact ids
+                                   # are patterns too); every other id is refused ("bad_robot_id")
     [robots.patterns]              # first match wins; fnmatch-style globs on the robot id
     "tracked*" = "tracked"
 
@@ -51,9 +57,11 @@ INPUT_LIMIT_FACTOR = 1000.0
 no robot reaches it, and 1e154 or more overflows the squared error statistics to inf"""
 
 _CLASS_KEYS = ("preset", "learner", "tau", "tolerance", "history", "params", "settings")
-_SERVER_KEYS = ("queue_size", "publish_interval", "summary_interval", "max_robots")
+_SERVER_KEYS = ("queue_size", "publish_interval", "summary_interval", "max_robots", "evict_idle_s",
+                "new_robots_per_s", "new_robots_burst")
 _TOP_KEYS = ("server", "classes", "robots")
-_ROBOTS_KEYS = ("default", "patterns")
+_ROBOTS_KEYS = ("default", "patterns", "admit")
+ADMIT = ("any", "listed")
 
 
 @dataclass(frozen=True)
@@ -62,6 +70,9 @@ class ServerSettings:
     publish_interval: float = 0.05
     summary_interval: float = 1.0
     max_robots: int = 1000
+    evict_idle_s: float = 30.0
+    new_robots_per_s: float = 50.0
+    new_robots_burst: int = 200
 
 
 @dataclass(frozen=True)
@@ -109,6 +120,11 @@ class FleetConfig:
     patterns: tuple[tuple[str, str], ...] = ()
     server: ServerSettings = field(default_factory=ServerSettings)
     source: str = "<default>"
+    admit: str = "any"
+
+    def admits(self, robot: str) -> bool:
+        """May this id become a robot of this server? (robots.admit)"""
+        return self.admit == "any" or any(fnmatch.fnmatchcase(robot, p) for p, _ in self.patterns)
 
     def class_for(self, robot: str) -> RobotClass:
         for pattern, cls in self.patterns:
@@ -121,7 +137,7 @@ class FleetConfig:
             "source": self.source,
             "server": dataclasses.asdict(self.server),
             "classes": {n: c.config_dict() for n, c in self.classes.items()},
-            "robots": {"default": self.default_class, "patterns": dict(self.patterns)},
+            "robots": {"default": self.default_class, "patterns": dict(self.patterns), "admit": self.admit},
         }
 
 
@@ -180,7 +196,11 @@ def _fleet(doc: dict[str, Any], source: str) -> FleetConfig:
         if not isinstance(cls, str) or cls not in classes:
             raise ConfigError(f"robots.patterns.{_key(pattern)}: {cls!r} is not a class; known: {', '.join(classes)}")
         patterns.append((pattern, cls))
-    return FleetConfig(classes=classes, default_class=default, patterns=tuple(patterns), server=server, source=source)
+    admit = robots.get("admit", "any")
+    if admit not in ADMIT:
+        raise ConfigError(f"robots.admit: {admit!r} is not one of {', '.join(ADMIT)}")
+    return FleetConfig(classes=classes, default_class=default, patterns=tuple(patterns), server=server, source=source,
+                       admit=admit)
 
 
 def _robot_class(name: str, t: dict[str, Any]) -> RobotClass:
@@ -259,6 +279,9 @@ def _server(t: dict[str, Any]) -> ServerSettings:
         publish_interval=_number(t.get("publish_interval", d.publish_interval), "server.publish_interval", minimum=0.0),
         summary_interval=_number(t.get("summary_interval", d.summary_interval), "server.summary_interval", minimum=0.0),
         max_robots=_integer(t.get("max_robots", d.max_robots), "server.max_robots", minimum=1),
+        evict_idle_s=_number(t.get("evict_idle_s", d.evict_idle_s), "server.evict_idle_s", minimum=0.0),
+        new_robots_per_s=_number(t.get("new_robots_per_s", d.new_robots_per_s), "server.new_robots_per_s", minimum=0.0),
+        new_robots_burst=_integer(t.get("new_robots_burst", d.new_robots_burst), "server.new_robots_burst", minimum=1),
     )
 
 

@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -98,6 +98,7 @@ class RobotSlot:
         self.history = CommandHistory(cls.history)
         self.n = n
         self.counters = Counters()
+        self.last_contact = time.monotonic()  # predict and observe threads: the latest write wins
         self.dirty = False
         self.last_publish = 0.0  # time.monotonic() of the last publication
         self._version = 0
@@ -274,14 +275,45 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-class Fleet:
-    """The robots this server holds; a robot is created from its class on first contact."""
+class _Rate:
+    """Token bucket: ``rate`` per second, at most ``burst`` at once (rate 0: no limit)."""
 
-    def __init__(self, config) -> None:  # config: FleetConfig
+    def __init__(self, rate: float, burst: int, now: float) -> None:
+        self.rate, self.burst = rate, burst
+        self.tokens, self.t = float(burst), now
+
+    def take(self, now: float) -> bool:
+        if self.rate == 0:
+            return True
+        self.tokens = min(float(self.burst), self.tokens + max(0.0, now - self.t) * self.rate)
+        self.t = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
+class Fleet:
+    """The robots this server holds; a robot is created from its class on first contact.
+
+    Admission (service/config.py): an id must be admitted by ``robots.admit``; new ids are
+    rate-limited over all senders together (``server.new_robots_per_s``: Zenoh does not tell a
+    queryable or subscriber who sent a message unless the sender chose to attach its source info,
+    so there is no trustworthy per-source key); at ``server.max_robots`` a robot that never paired
+    a sample and has been silent for ``server.evict_idle_s`` gives its place up (the longest silent
+    first), so ids made up by someone else cannot keep a real robot out for longer than that. A
+    robot that has learned anything is never evicted."""
+
+    def __init__(self, config, clock: Callable[[], float] = time.monotonic) -> None:  # config: FleetConfig
         self.config = config
         self._robots: dict[str, RobotSlot] = {}
         self._lock = threading.Lock()  # only robot creation takes it; lookups are a dict read
         self._sorted: tuple[dict[str, RobotSlot], list[RobotSlot]] | None = None
+        self._clock = clock
+        srv = config.server
+        self._rate = _Rate(srv.new_robots_per_s, srv.new_robots_burst, clock())
+        self.evicted = 0
+        self.on_evict: Callable[[RobotSlot], None] | None = None  # called with the lock held: keep it short
 
     def get(self, robot: str) -> RobotSlot | None:
         return self._robots.get(robot)
@@ -294,16 +326,45 @@ class Fleet:
             slot = self._robots.get(robot)
             if slot is not None:
                 return slot, False
-            limit = self.config.server.max_robots
-            if len(self._robots) >= limit:
-                raise MessageError("overloaded", f"this server holds its maximum of {limit} robots "
-                                   f"(server.max_robots); robot {robot} refused")
+            if not self.config.admits(robot):
+                raise MessageError("bad_robot_id", f"robot {robot} is not admitted by this server: robots.admit is "
+                                   f"\"listed\" and no robots.patterns entry matches it")
+            srv = self.config.server
+            now = self._clock()
+            victim = None
+            if len(self._robots) >= srv.max_robots:
+                victim = self._evictable(now)
+                if victim is None:
+                    raise MessageError("overloaded", f"this server holds its maximum of {srv.max_robots} robots "
+                                       f"(server.max_robots), none silent and untrained for server.evict_idle_s = "
+                                       f"{srv.evict_idle_s:g} s; robot {robot} refused")
+            if not self._rate.take(now):
+                raise MessageError("overloaded", f"new robots arrive faster than server.new_robots_per_s = "
+                                   f"{srv.new_robots_per_s:g} (burst {srv.new_robots_burst}); robot {robot} refused, "
+                                   f"try again")
             slot = RobotSlot(robot, self.config.class_for(robot))
+            slot.last_contact = now
             # copy-on-write: readers iterate a dict that is never mutated after they got it
             robots = dict(self._robots)
+            if victim is not None:
+                del robots[victim.robot]
+                self.evicted += 1
             robots[robot] = slot
             self._robots = robots
+            if victim is not None and self.on_evict is not None:
+                self.on_evict(victim)
             return slot, True
+
+    def _evictable(self, now: float) -> RobotSlot | None:
+        """The robot silent the longest among those that never paired a sample and have been silent
+        for evict_idle_s; None if there is none."""
+        idle = self.config.server.evict_idle_s
+        best = None
+        for s in self._robots.values():
+            if s.n == 0 and s.published.updates == 0 and now - s.last_contact >= idle:
+                if best is None or s.last_contact < best.last_contact:
+                    best = s
+        return best
 
     def install(self, robot: str, working: Compensator, n: int) -> RobotSlot:
         """Put a restored model in place (before serving, e.g. from a snapshot).

@@ -90,6 +90,7 @@ class Server:
         self.on_stop: list[Callable[["Server"], None]] = []  # run after learning stops, before close
         self.on_robot_created: list[Callable[[RobotSlot], None]] = []  # on first contact (handler thread)
         self.fleet = Fleet(fleet)
+        self.fleet.on_evict = self._evicted
         srv = fleet.server
         self.worker = LearningWorker(capacity=srv.queue_size, publish_interval=srv.publish_interval,
                                      summary_interval=srv.summary_interval, recorder=self.recorder,
@@ -189,6 +190,11 @@ class Server:
                     log.exception("robot-created hook %r failed", hook)
         return slot
 
+    def _evicted(self, slot: RobotSlot) -> None:
+        log.info("robot %s evicted (never learned, silent; server.max_robots reached)", slot.robot)
+        self._event("evict", f"robot {slot.robot} evicted: untrained and silent, its place was needed",
+                    {"evicted_total": self.fleet.evicted}, slot.robot)
+
     def _event(self, event: str, message: str, detail: dict[str, Any] | None = None, robot: str | None = None) -> None:
         msg: dict[str, Any] = {"v": 1, "event": event, "message": message}
         if detail is not None:
@@ -234,6 +240,7 @@ class Server:
     def _remember(self, slot: RobotSlot, req: dict[str, Any], state: Any, delta_v: list[float]) -> None:
         """After the reply left: count the predict, queue the command for pairing."""
         slot.counters.predicts += 1
+        slot.last_contact = time.monotonic()  # admission: a robot in contact is never evicted
         # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
         self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
 
@@ -330,6 +337,7 @@ class Server:
         else:
             slot.check_observe(obs)
         slot.counters.observes += 1
+        slot.last_contact = time.monotonic()
         self.worker.push_observe(slot, obs)
         if self._recording and raw is not None:
             self.recorder.record("observe", robot, raw, time.time_ns())
@@ -462,6 +470,7 @@ class Server:
             "v": 1, "server": self.server_id,
             "uptime_s": round((time.time_ns() - self._started_ns) / 1e9, 3) if self._started_ns else 0.0,
             "robots": len(self.fleet),
+            "robots_evicted": self.fleet.evicted,
             "predict_handler_us": self.predict_time.summary_us(),
             "predict_handler_cpu_us": self.predict_cpu.summary_us(),
             "observe_handler_us": self.observe_time.summary_us(),

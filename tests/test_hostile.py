@@ -280,3 +280,133 @@ def test_a_second_server_on_the_same_data_directory_refuses_to_start(server_fact
     third = server_factory("--fleet", str(TEST_FLEET), env={"FFCOMP_DATA": str(data)})
     assert third.alive() and (data / "logs" / ".ffcomp.lock").read_text().strip() == str(third.pid)
     assert third.stop() == 0
+
+
+# --------------------------------------------------------------------------- admission of new robots
+ADMIT_FLEET = """
+[server]
+max_robots = {max_robots}
+evict_idle_s = {idle}
+new_robots_per_s = {rate}
+new_robots_burst = {burst}
+publish_interval = 0.01
+[classes.fast]
+learner = "rls"
+[classes.fast.settings]
+min_samples = 5
+[robots]
+default = "fast"
+admit = "{admit}"
+[robots.patterns]
+"real-*" = "fast"
+"""
+
+
+def _admit_fleet(max_robots: int = 4, idle: float = 30.0, rate: float = 0.0, burst: int = 100, admit: str = "any"):
+    from ffcomp.service.config import parse_fleet
+
+    return parse_fleet(ADMIT_FLEET.format(max_robots=max_robots, idle=idle, rate=rate, burst=burst, admit=admit))
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _refused(fleet, robot: str) -> str:
+    from ffcomp.schemas.errors import MessageError
+
+    with pytest.raises(MessageError) as exc:
+        fleet.get_or_create(robot)
+    return exc.value.code + ": " + exc.value.message
+
+
+def test_untrained_silent_robots_make_room_and_trained_ones_never_do() -> None:
+    from ffcomp.service.robot import Fleet
+
+    clock = Clock()
+    fleet = Fleet(_admit_fleet(max_robots=3, idle=5.0), clock=clock)
+    evicted: list[str] = []
+    fleet.on_evict = lambda s: evicted.append(s.robot)
+    trained, _ = fleet.get_or_create("real-1")
+    trained.n = 1  # it paired a sample (the worker's count)
+    for junk in ("junk-a", "junk-b"):
+        fleet.get_or_create(junk)
+    assert "server.max_robots" in _refused(fleet, "real-2")  # all in contact within evict_idle_s
+    clock.t += 3.0
+    fleet.get("junk-b").last_contact = clock.t  # junk-b still sends
+    clock.t += 3.0  # junk-a silent 6 s, junk-b 3 s, real-1 6 s but trained
+    slot, created = fleet.get_or_create("real-2")
+    assert created and evicted == ["junk-a"] and fleet.evicted == 1
+    assert sorted(s.robot for s in fleet.slots()) == ["junk-b", "real-1", "real-2"]
+    clock.t += 10.0
+    fleet.get("real-2").n = 3
+    fleet.get_or_create("real-3")  # junk-b goes; the trained robots stay however silent
+    assert evicted == ["junk-a", "junk-b"]
+    assert "overloaded" in _refused(fleet, "real-4")
+    assert sorted(s.robot for s in fleet.slots()) == ["real-1", "real-2", "real-3"]
+
+
+def test_new_ids_are_rate_limited_and_listed_admission_refuses_unlisted_ids() -> None:
+    from ffcomp.service.robot import Fleet
+
+    clock = Clock()
+    fleet = Fleet(_admit_fleet(max_robots=100, rate=2.0, burst=3), clock=clock)
+    for i in range(3):
+        fleet.get_or_create(f"r{i}")
+    msg = _refused(fleet, "r3")
+    assert msg.startswith("overloaded") and "server.new_robots_per_s = 2" in msg
+    assert fleet.get_or_create("r0") == (fleet.get("r0"), False)  # known robots are not limited
+    clock.t += 0.5
+    assert fleet.get_or_create("r3")[1] and "new_robots_per_s" in _refused(fleet, "r4")
+    listed = Fleet(_admit_fleet(admit="listed"), clock=clock)
+    msg = _refused(listed, "junk-1")
+    assert msg.startswith("bad_robot_id") and 'robots.admit is "listed"' in msg and len(listed) == 0
+    assert listed.get_or_create("real-7")[1]
+
+
+def test_junk_ids_cannot_keep_a_real_robot_out(server_factory, zsession, tmp_path) -> None:
+    """A flood of made-up ids fills the server; once they are silent for evict_idle_s a real robot is
+    admitted (before: "overloaded" until a restart), and it keeps learning."""
+    fleet_file = tmp_path / "fleet.toml"
+    fleet_file.write_text(ADMIT_FLEET.format(max_robots=5, idle=1.0, rate=0.0, burst=100, admit="any"))
+    srv = server_factory("--fleet", str(fleet_file), "--no-record", "--no-snapshots")
+    raw = Raw(zsession(srv.port))
+    codes = []
+    for i in range(20):
+        ok, rep = raw.predict_raw(f"junk-{i}", codec.encode_predict_request(1.0, 1, [0.1, 0.0, 0.0]))
+        codes.append("ok" if ok else rep["code"])
+    assert codes == ["ok"] * 5 + ["overloaded"] * 15, codes
+    ok, rep = raw.predict_raw("real-1", codec.encode_predict_request(1.0, 1, [0.1, 0.0, 0.0]))
+    assert not ok and rep["code"] == "overloaded"  # the junk was in contact a moment ago
+    deadline = time.monotonic() + 10.0
+    while True:  # bounded: evict_idle_s is 1 s
+        ok, rep = raw.predict_raw("real-1", codec.encode_predict_request(1.0, 1, [0.1, 0.0, 0.0]))
+        if ok or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert ok, rep
+    run_disturbed_loop(raw, "real-1", 30, t0=10.0, gain=np.array([0.8, 0.8, 0.8]), offset=np.zeros(3))
+    info = raw.wait_info("real-1", lambda i: i["samples"] == 20)
+    assert info["compensating"] is True
+    listing = _fleet(raw)
+    assert listing["total"] == 5 and "real-1" in [r["robot"] for r in listing["robots"]]
+    ok, body, _ = raw.query("ffcomp/server/*/stats")
+    assert json.loads(body)["robots_evicted"] == 1
+
+
+def test_admission_settings_are_checked() -> None:
+    from ffcomp.service.config import parse_fleet
+    from ffcomp.service.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"robots.admit: 'some' is not one of any, listed"):
+        _admit_fleet(admit="some")
+    with pytest.raises(ConfigError, match=r"server.new_robots_burst: must be an integer >= 1"):
+        _admit_fleet(burst=0)
+    with pytest.raises(ConfigError, match=r"server.evict_idle_s: must be a finite number >= 0"):
+        parse_fleet('[server]\nevict_idle_s = -1\n[classes.a]\npreset = "ssl_omni"\n')
+    assert _admit_fleet().server.new_robots_per_s == 0.0 and parse_fleet(
+        '[classes.a]\npreset = "ssl_omni"\n').server.new_robots_per_s == 50.0
