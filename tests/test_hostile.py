@@ -410,3 +410,36 @@ def test_admission_settings_are_checked() -> None:
         parse_fleet('[server]\nevict_idle_s = -1\n[classes.a]\npreset = "ssl_omni"\n')
     assert _admit_fleet().server.new_robots_per_s == 0.0 and parse_fleet(
         '[classes.a]\npreset = "ssl_omni"\n').server.new_robots_per_s == 50.0
+
+
+# --------------------------------------------------------------------------- memory per robot
+def _lwpr_store_bytes(slot: RobotSlot) -> int:
+    return slot.working.learner._data.nbytes + slot.published.comp.learner._data.nbytes
+
+
+def test_lwpr_models_allocate_what_they_use() -> None:
+    """The RF store started with 16 slots per output (157 KB for ssl_omni) and each published copy
+    kept the doubled capacity: 314 KB per robot before it learned anything (bench/fleet_memory.py)."""
+    from ffcomp.service.learners.lwpr import LWPR
+
+    fleet = load_fleet(None)
+    slot = RobotSlot("r-mem", fleet.class_for("r-mem"))
+    assert _lwpr_store_bytes(slot) <= 40_000, _lwpr_store_bytes(slot)
+    # a copy holds the RFs in use and the one free slot the kernel needs; learning on it matches the original
+    rng = np.random.default_rng(5)
+    lw = LWPR(2, 1, init_D=25.0)
+    for _ in range(300):
+        x = rng.uniform(-1, 1, 2)
+        lw.update(x, [np.sin(3 * x[0]) * x[1]])
+    used = int(lw.model_size)
+    cp = lw.copy()
+    assert used >= 4 and cp._data.shape[1] == used + 1 <= lw._data.shape[1]
+    for _ in range(300):
+        x = rng.uniform(-1.5, 1.5, 2)
+        y = [np.cos(2 * x[1])]
+        lw.update(x, y)
+        cp.update(x, y)
+    assert cp.model_size == lw.model_size > used
+    probe = rng.uniform(-1.5, 1.5, (50, 2))
+    assert [cp.predict(x).tolist() for x in probe] == [lw.predict(x).tolist() for x in probe]
+    assert codec.encode(cp.get_state()) == codec.encode(lw.get_state())

@@ -55,7 +55,10 @@ from ffcomp.service.learners.state import pack_array, unpack_array
 _KERNELS = {"gaussian": K.KERNEL_GAUSSIAN, "bisquare": K.KERNEL_BISQUARE}
 _PRUNE_RULES = {"wider": K.PRUNE_WIDER, "narrower": K.PRUNE_NARROWER}
 _CAP_POLICIES = {"recycle": K.CAP_RECYCLE, "stop": K.CAP_STOP}
-_INITIAL_CAPACITY = 16
+# RF slots allocated at first (then doubled as RFs are added). An RF record is 409 floats (3.3 KB)
+# for 6 inputs: 16 slots x 3 outputs was 157 KB per model before it learned anything, twice per
+# robot on the server (working + published), i.e. 314 MB for 1000 robots (issue #16).
+_INITIAL_CAPACITY = 2
 _F64 = np.dtype(np.float64)
 
 
@@ -282,10 +285,17 @@ class LWPR(Learner):
     def copy(self) -> "LWPR":
         """An independent copy: the arrays are copied, the rest (hyper-parameters, ints, strings,
         never mutated after construction) is shared. The server publishes one per robot every
-        50 ms; deepcopy cost ~0.1-0.4 ms of interpreter time per copy, this a few µs plus memcpy."""
+        50 ms; deepcopy cost ~0.1-0.4 ms of interpreter time per copy, this a few µs plus memcpy.
+
+        The RF store is copied up to the RFs in use plus the one free slot that the kernel needs
+        for its next update (see update()), not its doubled capacity: a published model is only
+        read, and a copy that learns grows again as the original would have."""
         out = copy.copy(self)
         for name in self._ARRAYS:
-            setattr(out, name, getattr(self, name).copy())
+            if name != "_data":
+                setattr(out, name, getattr(self, name).copy())
+        used = min(int(self._ist[:, K.IST_NUM].max()) + 1, self._data.shape[1])
+        out._data = self._data[:, :used].copy()
         return out
 
     def _grow(self) -> None:
