@@ -183,7 +183,8 @@ def test_a_bad_robot_id_in_an_observe_batch_is_refused_alone_and_reported(raw) -
         raw.s.put("ffcomp/batch/observe", b"\x00not a batch")
         raw.s.put("ffcomp/robot/no.dots/observe", obs)
         got = glob.wait(3)
-        assert [e["code"] for _, e in got[1:]] == ["bad_payload", "bad_robot_id"], got
+        # (two subscribers, two threads: in either order)
+        assert sorted(e["code"] for _, e in got[1:]) == ["bad_payload", "bad_robot_id"], got
     finally:
         glob.close()
         mine.close()
