@@ -12,16 +12,18 @@ Threads and ownership (the GIL makes single-attribute reads and writes atomic, n
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
+from ffcomp.schemas.codec import encode_json
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.compensator import Compensator
-from ffcomp.service.config import RobotClass
+from ffcomp.service.config import INPUT_LIMIT_FACTOR, RobotClass
 from ffcomp.service.errors import ConfigError
 from ffcomp.service.pairer import Pairer
 from ffcomp.service.pairing import CommandHistory
@@ -43,6 +45,10 @@ class PublishedModel:
     version: int
     learner_summary: dict[str, Any]
     """Learner.summary() as of at most SUMMARY_REFRESH ago (model_size itself is exact)"""
+    fleet_entry: dict[str, Any]
+    """this robot's FleetListing entry (never mutated)"""
+    fleet_json: bytes
+    """fleet_entry as JSON: a listing joins these, so it costs no learner work on the query path"""
 
 
 def private_copy(comp: Compensator) -> Compensator:
@@ -92,6 +98,7 @@ class RobotSlot:
                              tau_auto=cls.tau_auto)
         self.n = n
         self.counters = Counters()
+        self.last_contact = time.monotonic()  # predict and observe threads: the latest write wins
         self.dirty = False
         self.last_publish = 0.0  # time.monotonic() of the last publication
         self._version = 0
@@ -124,9 +131,16 @@ class RobotSlot:
             self._learner_summary = comp.learner.summary()  # kept (never mutated) for summary_message
             self._summary_time = now
         self._version += 1
+        # Built here, on the learning thread: at 1000 robots a listing that called summary() per
+        # robot held the GIL for ~0.4 s per query (bench/fleet_listing.py), stalling predicts.
+        entry = {
+            "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner, "samples": self.n,
+            "model_size": self._model_size, "frozen": comp.frozen, "error_rms": finite_floats(comp.error_rms),
+        }
         return PublishedModel(comp=comp, n=self.n, updates=comp.learner_samples, model_size=self._model_size,
                               frozen=comp.frozen, taken_ns=time.time_ns(), version=self._version,
-                              learner_summary=self._learner_summary)
+                              learner_summary=self._learner_summary, fleet_entry=entry,
+                              fleet_json=encode_json(entry))
 
     def publish(self) -> PublishedModel:
         """Worker only: replace the published model by a fresh copy of the working one."""
@@ -148,8 +162,8 @@ class RobotSlot:
         return {
             "v": 1, "robot": self.robot, "samples": pub.n, "updates": pub.updates,
             "model_size": pub.model_size, "frozen": pub.frozen,
-            "compensating": comp.trained, "error_rms": comp.error_rms,
-            "counters": self.counters.as_dict(), "learner_summary": _jsonable(pub.learner_summary),
+            "compensating": comp.trained, "error_rms": finite_floats(comp.error_rms),
+            "counters": self.counters.as_dict(), "learner_summary": jsonable(pub.learner_summary),
             **_guard_fields(comp),
         }
 
@@ -158,23 +172,19 @@ class RobotSlot:
         s = pub.comp.summary()
         return {
             "v": 1, "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner,
-            "params": _jsonable(pub.comp.learner.params), "settings": pub.comp.settings.to_dict(),
+            "params": jsonable(pub.comp.learner.params), "settings": pub.comp.settings.to_dict(),
             "samples": pub.n, "updates": pub.updates, "model_size": pub.model_size, "frozen": pub.frozen,
             "compensating": bool(s["compensating"]),
-            "error_rms": [float(x) for x in s["error_rms"]], "counters": self.counters.as_dict(),
-            "learner_summary": _jsonable(s["learner"]),
+            "error_rms": finite_floats(s["error_rms"]), "counters": self.counters.as_dict(),
+            "learner_summary": jsonable(s["learner"]),
             **_guard_fields(pub.comp),
-            "delay": _jsonable(self.pairer.summary()),
+            "delay": jsonable(self.pairer.summary()),
             "pairing": {**self.pairer.counts.as_dict(), "held": self.pairer.held},
         }
 
     def fleet_entry(self) -> dict[str, Any]:
-        pub = self.published
-        return {
-            "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner, "samples": pub.n,
-            "model_size": pub.model_size, "frozen": pub.frozen,
-            "error_rms": [float(x) for x in pub.comp.summary()["error_rms"]],
-        }
+        """The FleetListing entry of the published model (kept at publication)."""
+        return dict(self.published.fleet_entry)
 
 
 def state_from(cls: RobotClass, robot: str, req: dict[str, Any]) -> np.ndarray:
@@ -204,13 +214,36 @@ def state_from(cls: RobotClass, robot: str, req: dict[str, Any]) -> np.ndarray:
         parts = parts + ([0.0] * n if a is None else a)
     if s.n_extra:
         parts = parts + e
+    if max(map(abs, parts)) > cls.smallest_limit:  # one C-level pass; the slow scan only then
+        names = [("v_des", i) for i in range(n)]
+        if s.use_acc:
+            names += [("a_des", i) for i in range(n)]
+        names += [("extra", i) for i in range(s.n_extra)]
+        _check_limits(cls, robot, parts, names, req)
     return np.array(parts, dtype=np.float64)
 
 
 def check_observe(cls: RobotClass, robot: str, obs: dict[str, Any]) -> None:
     n = cls.settings.n_axes
-    if len(obs["v_meas"]) != n:
-        raise _length_error(cls, robot, "v_meas", n, len(obs["v_meas"]), obs)
+    v = obs["v_meas"]
+    if len(v) != n:
+        raise _length_error(cls, robot, "v_meas", n, len(v), obs)
+    if max(map(abs, v)) > cls.smallest_limit:
+        _check_limits(cls, robot, v, [("v_meas", i) for i in range(n)], obs)
+
+
+def _check_limits(cls: RobotClass, robot: str, values: list[float], names: list[tuple[str, int]],
+                  msg: dict[str, Any]) -> None:
+    """Refuse a finite value the robot's class cannot mean (see config.INPUT_LIMIT_FACTOR): stored,
+    it would overflow the error statistics (JSON replies and snapshots then fail) and the learner."""
+    limits = cls.input_limits
+    for x, (name, i), j in zip(values, names, range(len(values))):
+        # v_meas is compared with v_des: it takes the v axes' limits (the first n of the state)
+        lim = limits[i if name == "v_meas" else j]
+        if not -lim <= x <= lim:
+            raise MessageError("bad_field", f"field {name}[{i}] must lie within +-{lim:g} for robot {robot} "
+                               f"(class {cls.name}: {INPUT_LIMIT_FACTOR:g} x its input bound), got {x!r:.30}",
+                               field=f"{name}[{i}]", seq=msg.get("seq"))
 
 
 def _length_error(cls: RobotClass, robot: str, name: str, want: int, got: int, msg: dict[str, Any]) -> MessageError:
@@ -220,19 +253,27 @@ def _length_error(cls: RobotClass, robot: str, name: str, want: int, got: int, m
 
 def _guard_fields(comp: Compensator) -> dict[str, Any]:
     """The guard's state and the clip counters, as admin/info and the summary records carry them."""
-    return {"guard": comp.guard.summary() if comp.guard is not None else None, "clips": comp.clip_counts()}
+    guard = None if comp.guard is None else {k: finite_floats(v) for k, v in comp.guard.summary().items()}
+    return {"guard": guard, "clips": comp.clip_counts()}
 
 
-def _jsonable(obj: Any) -> Any:
+def finite_floats(values: Any) -> list[float]:
+    """A statistic as finite floats: one that overflowed (a model restored from a log written before
+    inputs were bounded can hold one) shows as the largest float, so that the reply stays JSON and
+    keeps its schema (error_rms: finite numbers) instead of failing as a whole."""
+    return [x if x - x == 0.0 else sys.float_info.max for x in map(float, values)]
+
+
+def jsonable(obj: Any) -> Any:
     """Plain JSON values: numpy arrays/scalars to lists/numbers, non-finite floats to None."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
+        return jsonable(obj.item())
     if isinstance(obj, float) and not np.isfinite(obj):
         return None
     if isinstance(obj, (bytes, bytearray)):
@@ -240,13 +281,45 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-class Fleet:
-    """The robots this server holds; a robot is created from its class on first contact."""
+class _Rate:
+    """Token bucket: ``rate`` per second, at most ``burst`` at once (rate 0: no limit)."""
 
-    def __init__(self, config) -> None:  # config: FleetConfig
+    def __init__(self, rate: float, burst: int, now: float) -> None:
+        self.rate, self.burst = rate, burst
+        self.tokens, self.t = float(burst), now
+
+    def take(self, now: float) -> bool:
+        if self.rate == 0:
+            return True
+        self.tokens = min(float(self.burst), self.tokens + max(0.0, now - self.t) * self.rate)
+        self.t = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
+class Fleet:
+    """The robots this server holds; a robot is created from its class on first contact.
+
+    Admission (service/config.py): an id must be admitted by ``robots.admit``; new ids are
+    rate-limited over all senders together (``server.new_robots_per_s``: Zenoh does not tell a
+    queryable or subscriber who sent a message unless the sender chose to attach its source info,
+    so there is no trustworthy per-source key); at ``server.max_robots`` a robot that never paired
+    a sample and has been silent for ``server.evict_idle_s`` gives its place up (the longest silent
+    first), so ids made up by someone else cannot keep a real robot out for longer than that. A
+    robot that has learned anything is never evicted."""
+
+    def __init__(self, config, clock: Callable[[], float] = time.monotonic) -> None:  # config: FleetConfig
         self.config = config
         self._robots: dict[str, RobotSlot] = {}
         self._lock = threading.Lock()  # only robot creation takes it; lookups are a dict read
+        self._sorted: tuple[dict[str, RobotSlot], list[RobotSlot]] | None = None
+        self._clock = clock
+        srv = config.server
+        self._rate = _Rate(srv.new_robots_per_s, srv.new_robots_burst, clock())
+        self.evicted = 0
+        self.on_evict: Callable[[RobotSlot], None] | None = None  # called with the lock held: keep it short
 
     def get(self, robot: str) -> RobotSlot | None:
         return self._robots.get(robot)
@@ -259,16 +332,45 @@ class Fleet:
             slot = self._robots.get(robot)
             if slot is not None:
                 return slot, False
-            limit = self.config.server.max_robots
-            if len(self._robots) >= limit:
-                raise MessageError("overloaded", f"this server holds its maximum of {limit} robots "
-                                   f"(server.max_robots); robot {robot} refused")
+            if not self.config.admits(robot):
+                raise MessageError("bad_robot_id", f"robot {robot} is not admitted by this server: robots.admit is "
+                                   f"\"listed\" and no robots.patterns entry matches it")
+            srv = self.config.server
+            now = self._clock()
+            victim = None
+            if len(self._robots) >= srv.max_robots:
+                victim = self._evictable(now)
+                if victim is None:
+                    raise MessageError("overloaded", f"this server holds its maximum of {srv.max_robots} robots "
+                                       f"(server.max_robots), none silent and untrained for server.evict_idle_s = "
+                                       f"{srv.evict_idle_s:g} s; robot {robot} refused")
+            if not self._rate.take(now):
+                raise MessageError("overloaded", f"new robots arrive faster than server.new_robots_per_s = "
+                                   f"{srv.new_robots_per_s:g} (burst {srv.new_robots_burst}); robot {robot} refused, "
+                                   f"try again")
             slot = RobotSlot(robot, self.config.class_for(robot))
+            slot.last_contact = now
             # copy-on-write: readers iterate a dict that is never mutated after they got it
             robots = dict(self._robots)
+            if victim is not None:
+                del robots[victim.robot]
+                self.evicted += 1
             robots[robot] = slot
             self._robots = robots
+            if victim is not None and self.on_evict is not None:
+                self.on_evict(victim)
             return slot, True
+
+    def _evictable(self, now: float) -> RobotSlot | None:
+        """The robot silent the longest among those that never paired a sample and have been silent
+        for evict_idle_s; None if there is none."""
+        idle = self.config.server.evict_idle_s
+        best = None
+        for s in self._robots.values():
+            if s.n == 0 and s.published.updates == 0 and now - s.last_contact >= idle:
+                if best is None or s.last_contact < best.last_contact:
+                    best = s
+        return best
 
     def install(self, robot: str, working: Compensator, n: int) -> RobotSlot:
         """Put a restored model in place (before serving, e.g. from a snapshot).
@@ -289,6 +391,15 @@ class Fleet:
 
     def slots(self) -> list[RobotSlot]:
         return list(self._robots.values())
+
+    def sorted_slots(self) -> list[RobotSlot]:
+        """The robots by id (for paged listings); sorted once per change of the robot set. The
+        cache names the dict it was sorted from, so a robot created meanwhile is never missed."""
+        robots = self._robots
+        cached = self._sorted
+        if cached is None or cached[0] is not robots:
+            cached = self._sorted = (robots, sorted(robots.values(), key=lambda s: s.robot))
+        return cached[1]
 
     def __len__(self) -> int:
         return len(self._robots)

@@ -26,7 +26,7 @@ from ffcomp.schemas.codec import (check_observe_item, check_predict_request_item
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.config import FleetConfig
 from ffcomp.service.hooks import NullRecorder, Recorder, SnapshotHook
-from ffcomp.service.robot import Fleet, RobotSlot, check_observe, state_from
+from ffcomp.service.robot import Fleet, RobotSlot, check_observe, jsonable, state_from
 from ffcomp.service.timing import GcPauses, Tally
 from ffcomp.service.worker import LearningWorker
 
@@ -39,6 +39,32 @@ ENC_JSON = zenoh.Encoding(keys.ENC_JSON)
 
 def _internal(what: str, exc: Exception) -> MessageError:
     return MessageError("internal", f"{what} failed: {type(exc).__name__}: {exc}"[:300])
+
+
+def _json(msg: dict[str, Any]) -> bytes:
+    """JSON bytes of an admin/fleet/stats reply; a non-finite number in it becomes null rather than
+    turning the whole reply into an "internal" error."""
+    try:
+        return encode_json(msg)
+    except ValueError:
+        return encode_json(jsonable(msg))
+
+
+FLEET_PARAMETERS = ("offset", "limit")
+
+
+def _fleet_page(parameters: Any) -> tuple[int, int | None]:
+    """(offset, limit) from the selector's parameters, e.g. ``ffcomp/fleet?offset=200;limit=100``."""
+    values: dict[str, int] = {}
+    for name, value in parameters:
+        if name not in FLEET_PARAMETERS:
+            raise MessageError("bad_field", f"unknown fleet parameter {name!r:.40}; known: {', '.join(FLEET_PARAMETERS)}",
+                               field=name[:64])
+        if not (value.isascii() and value.isdigit() and len(value) <= 9):
+            raise MessageError("bad_field", f"fleet parameter {name} must be an integer in 0..999999999, "
+                               f"got {value!r:.40}", field=name)
+        values[name] = int(value)
+    return values.get("offset", 0), values.get("limit")
 
 
 def default_server_id() -> str:
@@ -64,6 +90,7 @@ class Server:
         self.on_stop: list[Callable[["Server"], None]] = []  # run after learning stops, before close
         self.on_robot_created: list[Callable[[RobotSlot], None]] = []  # on first contact (handler thread)
         self.fleet = Fleet(fleet)
+        self.fleet.on_evict = self._evicted
         srv = fleet.server
         self.worker = LearningWorker(capacity=srv.queue_size, publish_interval=srv.publish_interval,
                                      summary_interval=srv.summary_interval, recorder=self.recorder,
@@ -79,6 +106,7 @@ class Server:
         self._started_ns = 0
         self._stopped = False
         self._robot_of_key: dict[str, str] = {}  # valid predict/observe key -> robot id (parse once)
+        self._stats_key = f"{keys.server_token_key(self.server_id, self.prefix)}/stats"
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, warm_up: bool = True) -> "Server":
@@ -96,7 +124,7 @@ class Server:
             s.declare_subscriber(keys.batch_observe_key(p), self._on_observe_batch),
             s.declare_queryable(keys.admin_wildcard(p), self._on_admin),
             s.declare_queryable(keys.fleet_key(p), self._on_fleet),
-            s.declare_queryable(f"{keys.server_token_key(self.server_id, p)}/stats", self._on_stats),
+            s.declare_queryable(self._stats_key, self._on_stats),
         ]
         self._event("start", f"server {self.server_id} started", {
             "server": self.server_id, "prefix": p, "pid": os.getpid(), "zid": str(s.zid()),
@@ -162,6 +190,11 @@ class Server:
                     log.exception("robot-created hook %r failed", hook)
         return slot
 
+    def _evicted(self, slot: RobotSlot) -> None:
+        log.info("robot %s evicted (never learned, silent; server.max_robots reached)", slot.robot)
+        self._event("evict", f"robot {slot.robot} evicted: untrained and silent, its place was needed",
+                    {"evicted_total": self.fleet.evicted}, slot.robot)
+
     def _event(self, event: str, message: str, detail: dict[str, Any] | None = None, robot: str | None = None) -> None:
         msg: dict[str, Any] = {"v": 1, "event": event, "message": message}
         if detail is not None:
@@ -207,6 +240,7 @@ class Server:
     def _remember(self, slot: RobotSlot, req: dict[str, Any], state: Any, delta_v: list[float]) -> None:
         """After the reply left: count the predict, queue the command for pairing."""
         slot.counters.predicts += 1
+        slot.last_contact = time.monotonic()  # admission: a robot in contact is never evicted
         # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
         self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
 
@@ -226,7 +260,9 @@ class Server:
             raw = payload.to_bytes() if payload is not None else None
             req = decode_predict_request(raw)
             slot, state, delta_v, reply = self._predict(robot, req)
-            query.reply(key, reply, encoding=ENC_MSGPACK)
+            # every reply on its own concrete key: a query on a wildcard (ffcomp/**) gets one reply
+            # per endpoint, which consolidation would otherwise merge as "the same key"
+            query.reply(f"{self.prefix}/robot/{robot}/predict", reply, encoding=ENC_MSGPACK)
             self._remember(slot, req, state, delta_v)
             if self._recording:
                 # the wire bytes as they were: the recorder need not encode them again
@@ -264,7 +300,7 @@ class Server:
                     log.exception("batch predict for %s failed", robot)
                     answers.append((robot, self._refused(robot, _internal("predict", exc))))
             reply = encode_predict_batch_reply(answers)
-            query.reply(str(query.key_expr), reply, encoding=ENC_MSGPACK)
+            query.reply(keys.batch_predict_key(self.prefix), reply, encoding=ENC_MSGPACK)
             for slot, req, state, delta_v in done:
                 self._remember(slot, req, state, delta_v)
             if self._recording:  # the batch as it was on the wire, once (its items name the robots)
@@ -301,6 +337,7 @@ class Server:
         else:
             slot.check_observe(obs)
         slot.counters.observes += 1
+        slot.last_contact = time.monotonic()
         self.worker.push_observe(slot, obs)
         if self._recording and raw is not None:
             self.recorder.record("observe", robot, raw, time.time_ns())
@@ -324,11 +361,21 @@ class Server:
             items = decode_observe_batch(raw)
             if self._recording:  # the batch as it was on the wire, once (a bad item in it is reported below)
                 self.recorder.record("observe_batch", None, raw, time.time_ns())
+            bad_ids: list[str] = []
             for robot, item in items.items():
+                if not keys.is_robot_id(robot):  # refused alone: the other robots still learn
+                    bad_ids.append(robot)
+                    continue
                 try:
                     self._observe(robot, check_observe_item(robot, item), None)
                 except Exception as exc:  # this robot's measurement only; the others go on
                     self._observe_failed(robot, exc)
+            if bad_ids:  # one error for them all: a put cannot make the server publish 64
+                shown = ", ".join(repr(r)[:40] for r in bad_ids[:8]) + (", ..." if len(bad_ids) > 8 else "")
+                self._observe_failed(None, MessageError(
+                    "bad_robot_id", f"observe batch: {len(bad_ids)} robot id(s) not matching "
+                    f"{keys.ROBOT_ID_PATTERN} refused ({shown}); the other robots' measurements were taken",
+                    field=f"observations.{bad_ids[0][:64]}"))
         except Exception as exc:  # the envelope: no robot to address the error to
             self._observe_failed(None, exc)
         finally:
@@ -344,11 +391,13 @@ class Server:
         self._publish_error(robot, err)
 
     def _publish_error(self, robot: str | None, err: MessageError) -> None:
-        """Puts cannot be answered: a malformed Observe is reported on <prefix>/robot/<id>/errors."""
-        if robot is None or self.session is None:
-            return  # no valid robot id: nowhere to address it; counted and recorded
+        """Puts cannot be answered: a malformed Observe is reported on <prefix>/robot/<id>/errors,
+        or on <prefix>/errors when it names no valid robot (schemas/keys.py)."""
+        if self.session is None:
+            return
+        key = keys.errors_key(robot, self.prefix) if robot is not None else keys.global_errors_key(self.prefix)
         try:
-            self.session.put(keys.errors_key(robot, self.prefix), encode(error_of(err)), encoding=ENC_MSGPACK)
+            self.session.put(key, encode(error_of(err)), encoding=ENC_MSGPACK)
         except Exception:
             log.exception("publishing an error for %s failed", robot)
 
@@ -362,7 +411,7 @@ class Server:
             if op not in keys.ADMIN_OPS:
                 raise MessageError("unknown_op", f"unknown admin op {op!r}; known: {', '.join(keys.ADMIN_OPS)}")
             reply = self._admin(robot, op)
-            query.reply(key, encode_json(reply), encoding=ENC_JSON)
+            query.reply(keys.admin_key(robot, op, self.prefix), _json(reply), encoding=ENC_JSON)
         except MessageError as err:
             slot = self.fleet.get(robot) if robot is not None else None
             if slot is not None:
@@ -394,11 +443,22 @@ class Server:
         log.info("admin %s %s", op, robot)
         return {"v": 1, "robot": robot, "op": op, "ok": True}
 
+    def fleet_listing(self, offset: int = 0, limit: int | None = None) -> bytes:
+        """The FleetListing JSON of robots [offset, offset + limit) by id (all from offset if limit
+        is None). It joins the entries kept at each publication: no learner work, whatever the fleet."""
+        slots = self.fleet.sorted_slots()
+        page = slots[offset:] if limit is None else slots[offset:offset + limit]
+        head = {"v": 1, "server": self.server_id, "total": len(slots), "offset": offset}
+        if limit is not None:
+            head["limit"] = limit
+        return b"".join((encode_json(head)[:-1], b',"robots":[', b",".join(s.published.fleet_json for s in page), b"]}"))
+
     def _on_fleet(self, query: Any) -> None:
         try:
-            robots = [slot.fleet_entry() for slot in sorted(self.fleet.slots(), key=lambda s: s.robot)]
-            query.reply(str(query.key_expr), encode_json({"v": 1, "server": self.server_id, "robots": robots}),
-                        encoding=ENC_JSON)
+            offset, limit = _fleet_page(query.parameters)
+            query.reply(keys.fleet_key(self.prefix), self.fleet_listing(offset, limit), encoding=ENC_JSON)
+        except MessageError as err:
+            self._reply_err(query, encode_json(error_of(err)), ENC_JSON)
         except Exception as exc:
             log.exception("fleet failed")
             self._reply_err(query, encode_json(error_reply("internal", f"{type(exc).__name__}: {exc}"[:300])), ENC_JSON)
@@ -410,6 +470,7 @@ class Server:
             "v": 1, "server": self.server_id,
             "uptime_s": round((time.time_ns() - self._started_ns) / 1e9, 3) if self._started_ns else 0.0,
             "robots": len(self.fleet),
+            "robots_evicted": self.fleet.evicted,
             "predict_handler_us": self.predict_time.summary_us(),
             "predict_handler_cpu_us": self.predict_cpu.summary_us(),
             "observe_handler_us": self.observe_time.summary_us(),
@@ -422,7 +483,7 @@ class Server:
 
     def _on_stats(self, query: Any) -> None:
         try:
-            query.reply(str(query.key_expr), encode_json(self.stats()), encoding=ENC_JSON)
+            query.reply(self._stats_key, _json(self.stats()), encoding=ENC_JSON)
         except Exception as exc:
             log.exception("stats failed")
             self._reply_err(query, encode_json(error_reply("internal", f"{type(exc).__name__}: {exc}"[:300])), ENC_JSON)
