@@ -84,7 +84,7 @@ def test_huge_finite_inputs_are_refused_and_stored_nowhere(raw) -> None:
     assert "v_meas[0]" in got[0][1]["message"] and got[0][1]["seq"] == 500 and "v_meas[1]" in got[1][1]["message"]
     # nothing stored: the model is as it was, and fleet and info answer (they said "internal" before)
     after = raw.info(robot)
-    assert {k: v for k, v in after.items() if k not in ("counters", "recorder")} == before
+    assert {k: v for k, v in after.items() if k not in ("counters", "pairing", "recorder")} == before
     assert after["counters"]["paired"] == 30
     entry = {r["robot"]: r for r in _fleet(raw)["robots"]}[robot]
     assert entry["samples"] == 30 and all(np.isfinite(entry["error_rms"]))
@@ -100,8 +100,9 @@ def test_an_overflowed_statistic_never_breaks_json_replies() -> None:
     fleet = load_fleet(None)
     slot = RobotSlot("r-old", fleet.class_for("r-old"))
     state = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
-    with np.errstate(over="ignore"):
-        slot.working.learn(state, np.zeros(3), np.array([1e200, 0.0, 0.0]))
+    slot.working.learn(state, np.zeros(3), np.array([1e200, 0.0, 0.0]))
+    assert np.isfinite(slot.working.error_rms[0])  # the compensator's own statistic no longer overflows
+    slot.working._stats.err_ms[0] = np.inf  # as a model rebuilt by an older version could hold
     assert not np.isfinite(slot.working.error_rms[0])
     slot.n = 1
     slot.publish()
