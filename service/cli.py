@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(p)
-    from ffcomp.service.recording.persistence import add_arguments as add_persistence_args
+    from ffcomp.service.persistence import add_arguments as add_persistence_args
 
     add_persistence_args(p)
     return p
@@ -70,7 +70,7 @@ def serve_main(argv: list[str]) -> int:
         print(f"ffcomp serve: {exc}", file=sys.stderr)
         return 2
 
-    from ffcomp.service.recording.persistence import Persistence
+    from ffcomp.service.persistence import Persistence
     from ffcomp.service.server import Server, default_server_id
 
     server_id = args.server_id or default_server_id()

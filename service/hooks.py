@@ -20,11 +20,20 @@ class Recorder(Protocol):
         ``message`` may be the msgpack bytes of the wire payload (predict request/reply, observe,
         and the batch messages, which are recorded once, as they were, with robot None)."""
 
-    # Optional, for fewer calls on the server's busy threads (McapRecorder has both):
-    # record_pair((kind, kind2), robot, request, reply, log_time_ns), a request and its reply;
-    # record_samples([(robot, *values), ...], log_time_ns), "sample" records as the values
-    # records.sample_record_of takes. A Recorder without them gets record() calls (each sample as
-    # sample_record_of(values)).
+    def record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
+                    log_time_ns: int) -> None:
+        """record(kinds[0], robot, request, t) then record(kinds[1], robot, reply, t), in one call
+        (fewer calls on the server's busy threads)."""
+
+    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+        """A "sample" record per (robot, *values) of ``samples``, the values as
+        recording.records.sample_record_of takes them (the learning worker's, a batch per call)."""
+
+    def position(self) -> dict[str, Any]:
+        """{file, log_time_ns}: where the log is now (snapshots store it)."""
+
+    def drain(self, timeout: float = 5.0) -> bool:
+        """Wait until everything recorded so far is written; False on timeout."""
 
     def stats(self) -> dict[str, Any]:
         """{written, dropped, write_errors, files, current_file, ...}"""
@@ -37,6 +46,19 @@ class NullRecorder:
 
     def record(self, kind: str, robot: str | None, message: dict[str, Any] | bytes, log_time_ns: int) -> None:
         pass
+
+    def record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
+                    log_time_ns: int) -> None:
+        pass
+
+    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+        pass
+
+    def position(self) -> dict[str, Any]:
+        return {"file": None, "log_time_ns": 0}
+
+    def drain(self, timeout: float = 5.0) -> bool:
+        return True
 
     def stats(self) -> dict[str, Any]:
         return {"enabled": False, "written": 0, "dropped": 0, "write_errors": 0, "files": 0, "current_file": None}

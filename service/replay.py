@@ -2,7 +2,7 @@
 
 Rebuilds each robot's model from the recorded samples. With the recorded learner and settings the
 result is the live model, bit for bit. With ``--learner``/``--set`` it shows what another learner
-or other parameters would have done on the same data (see :mod:`ffcomp.service.recording.rebuild` for the
+or other parameters would have done on the same data (see :mod:`ffcomp.service.rebuild` for the
 robot model this assumes): the per-axis RMS error without compensation (estimated), with the live
 compensation (recorded) and with the replayed one, over all samples and over the second half.
 
@@ -21,7 +21,7 @@ from typing import Any, Iterable
 
 from ffcomp.service.compensator import Compensator
 from ffcomp.service.errors import ConfigError
-from ffcomp.service.recording.rebuild import Rebuilder, RobotRebuild
+from ffcomp.service.rebuild import Rebuilder, RobotRebuild
 from ffcomp.service.recording.reader import LogSet
 from ffcomp.service.snapshots import SnapshotStore
 

@@ -58,8 +58,7 @@ class Server:
         self.server_id = keys.check_server_id(server_id or default_server_id())
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
-        # a request and its reply in one call where the recorder offers it (McapRecorder does)
-        self._record_pair = getattr(self.recorder, "record_pair", None) or self._record_pair_each
+        self._record_pair = self.recorder.record_pair  # a request and its reply in one call
         self.snapshot_hook = snapshot_hook
         self.on_stop: list[Callable[["Server"], None]] = []  # run after learning stops, before close
         self.on_robot_created: list[Callable[[RobotSlot], None]] = []  # on first contact (handler thread)
@@ -209,11 +208,6 @@ class Server:
         slot.counters.predicts += 1
         # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
         self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
-
-    def _record_pair_each(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
-                          log_time_ns: int) -> None:
-        self.recorder.record(kinds[0], robot, request, log_time_ns)
-        self.recorder.record(kinds[1], robot, reply, log_time_ns)
 
     def _on_predict(self, query: Any) -> None:
         t0 = time.perf_counter_ns()

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from ffcomp.schemas import codec
 from ffcomp.schemas.keys import is_robot_id
 from ffcomp.service.compensator import Compensator
 from ffcomp.service.errors import StateError
-from ffcomp.service.recording import codec_bridge
 
 MAGIC = b"FFCSNAP1"
 FORMAT = "ffcomp-snapshot"
@@ -85,7 +85,7 @@ class SnapshotStore:
         same lock as ``n``; log events older than it are part of the snapshot."""
         pos = log_position or {}
         now = time.time_ns()
-        body = codec_bridge.encode_record(
+        body = codec.encode(
             {
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,
@@ -152,7 +152,7 @@ def read_snapshot(path: str | Path) -> Snapshot:
     if zlib.crc32(body) != crc:
         raise StateError(f"{p}: checksum mismatch (corrupt file)")
     try:
-        d = codec_bridge.decode_large(body)
+        d = codec.unpack_large(body)
     except Exception as exc:  # noqa: BLE001 - the codec's own error type is not ours to know
         raise StateError(f"{p}: cannot decode: {exc}") from exc
     if not isinstance(d, dict) or d.get("format") != FORMAT:

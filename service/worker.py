@@ -26,7 +26,6 @@ from typing import Any, Callable
 import numpy as np
 
 from ffcomp.service.hooks import NullRecorder, Recorder
-from ffcomp.service.recording.records import sample_record_of
 from ffcomp.service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
@@ -50,9 +49,7 @@ class LearningWorker:
         self.summary_interval = summary_interval
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
-        # the MCAP recorder takes the samples' values as they are, a batch per call (framed in bulk
-        # later); any other Recorder gets each "sample" record as a dict through record()
-        self._record_samples = getattr(self.recorder, "record_samples", None) or self._samples_as_records
+        self._record_samples = self.recorder.record_samples  # the samples' values as they are, a batch per call
         self._learned: list[tuple] = []  # this batch's samples, recorded when it ends
         self._slots = slots
         self._queue: deque[tuple[RobotSlot, Any]] = deque()
@@ -230,10 +227,6 @@ class LearningWorker:
             self._learned.append((slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v, v_meas,
                                   res.label, res.error, res.learned))
         return True
-
-    def _samples_as_records(self, samples: list[tuple], log_time_ns: int) -> None:
-        for s in samples:
-            self.recorder.record("sample", s[0], sample_record_of(s[1:]), log_time_ns)
 
     def _apply(self, c: ControlOp) -> None:
         try:

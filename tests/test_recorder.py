@@ -179,7 +179,7 @@ def test_failing_disk_drops_and_counts_without_blocking(tmp_path):
     res = json.loads(out.stdout.strip().splitlines()[-1])
     st = res["stats"]
     assert st["write_errors"] > 0 and st["dropped_io"] > 0 and st["files"] > 1
-    assert "File too large" in st["last_error"] or "Errno 27" in st["last_error"]
+    assert "I/O error" in st["last_error"]  # the SDK's words for EFBIG (and ENOSPC)
     assert st["written"] + st["dropped"] >= 6000
     assert any(e["reason"] == "write_error" for e in res["events"])
     records = list(LogSet.of([tmp_path / "log"]).records())
@@ -190,149 +190,7 @@ def test_failing_disk_drops_and_counts_without_blocking(tmp_path):
           f"files {st['files']}, worst record() call {res['worst_record_s'] * 1e6:.0f} us")
 
 
-
-def _frame_chunks(msgs, chunk_bytes):
-    """(records, channel ids, log times, offsets) chunks of (channel id, log time, data, sequence)
-    messages, framed as the recorder frames them."""
-    from ffcomp.service.recording.mcapfile import MESSAGE_FIXED, MESSAGE_HEAD
-
-    chunks, buf, cids, times, offsets = [], bytearray(), [], [], []
-    for cid, t, data, seq in msgs:
-        cids.append(cid)
-        times.append(t)
-        offsets.append(len(buf))
-        buf += MESSAGE_HEAD.pack(0x05, MESSAGE_FIXED + len(data), cid, seq, t, t) + data
-        if len(buf) >= chunk_bytes:
-            chunks.append((bytes(buf), cids, times, offsets))
-            buf, cids, times, offsets = bytearray(), [], [], []
-    if buf:
-        chunks.append((bytes(buf), cids, times, offsets))
-    return chunks
-
-
-def _check_message_indexes(raw):
-    """Every message index entry of every chunk points at a message record of its channel with
-    its log time, and the entries cover every message of the chunk (what seeking readers use)."""
-    import io
-
-    import zstandard
-
-    summary = make_reader(io.BytesIO(raw)).get_summary()
-    total = 0
-    for ci in summary.chunk_indexes:
-        body = raw[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
-        start, end, size, _crc, clen = struct.unpack_from("<QQQII", body, 0)
-        (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
-        data = body[40 + clen: 40 + clen + dlen]
-        records = zstandard.decompress(data, size) if ci.compression == "zstd" else data
-        assert (start, end, len(records)) == (ci.message_start_time, ci.message_end_time, ci.uncompressed_size)
-        entries = 0
-        for cid, at in ci.message_index_offsets.items():
-            op, _length, icid, n = struct.unpack_from("<BQHI", raw, at)
-            assert (op, icid) == (0x07, cid)
-            pairs = struct.unpack_from(f"<{n // 8}Q", raw, at + 15)
-            for t, off in zip(pairs[::2], pairs[1::2]):
-                mop, _mlen, mcid, _seq, mt = struct.unpack_from("<BQHIQ", records, off)
-                assert (mop, mcid, mt) == (0x05, cid, t)
-                entries += 1
-        count = 0
-        pos = 0
-        while pos < len(records):
-            op, length = struct.unpack_from("<BQ", records, pos)
-            count += op == 0x05
-            pos += 9 + length
-        assert entries == count
-        total += count
-        # the chunk record is exactly chunk_length long, and its message indexes exactly follow it
-        op, length = struct.unpack_from("<BQ", raw, ci.chunk_start_offset)
-        assert op == 0x06 and 9 + length == ci.chunk_length
-        at = ci.chunk_start_offset + ci.chunk_length
-        while raw[at] == 0x07:
-            at += 9 + struct.unpack_from("<Q", raw, at + 1)[0]
-        assert at - ci.chunk_start_offset - ci.chunk_length == ci.message_index_length
-    assert total == summary.statistics.message_count
-    # the footer's CRC: over the summary section and the footer's own fields before it
-    import zlib
-
-    footer = raw[-8 - 29: -8]
-    op, _length, summary_start, offsets_start, crc = struct.unpack("<BQQQI", footer)
-    assert op == 0x02 and crc == zlib.crc32(raw[summary_start: len(raw) - 8 - 29] + footer[:-4])
-
-
-@pytest.mark.parametrize("compression, level", [("zstd", 1), ("zstd", 3), ("none", 3)])
-def test_chunk_file_reads_back_as_mcaps_writer_file(compression, level):
-    """McapChunkFile (the recorder's file writer) against mcap's own Writer on the same messages
-    (three channels, out-of-order log times, chunks rolling over at 8 KB): mcap's readers read the same
-    messages, channels, schemas, metadata and statistics from both, the CRCs check, and every
-    message index entry points at its message."""
-    import io
-    import random
-
-    from mcap.stream_reader import StreamReader
-    from mcap.writer import CompressionType, Writer
-
-    from ffcomp.service.recording.mcapfile import McapChunkFile
-
-    rnd = random.Random(3)
-    msgs = [(rnd.randint(1, 3), 10_000 + i * 7 - rnd.randint(0, 50), rnd.randbytes(rnd.randint(0, 300)), i + 1)
-            for i in range(3000)]
-    schema = b'{"type": "object"}'
-
-    ref = io.BytesIO()
-    w = Writer(ref, chunk_size=8 * 1024, compression=CompressionType.ZSTD)
-    w.start(profile="", library="x")
-    w.add_metadata("m", {"a": "1"})
-    sid = w.register_schema("s", "jsonschema", schema)
-    for topic in ("/a", "/b", "/c"):
-        w.register_channel(topic, "msgpack", sid, {"kind": topic})
-    for cid, t, data, seq in msgs:
-        w.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
-    w.finish()
-
-    ours = io.BytesIO()
-    f = McapChunkFile(ours, compression=compression, zstd_level=level, library="x")
-    f.add_metadata("m", {"a": "1"})
-    f.add_schema(1, "s", "jsonschema", schema)
-    for cid, topic in enumerate(("/a", "/b", "/c"), 1):
-        f.add_channel(cid, topic, "msgpack", 1, {"kind": topic})
-    for records, cids, times, offsets in _frame_chunks(msgs, 8 * 1024):
-        f.add_chunk(records, cids, times, offsets)
-    f.finish()
-    assert f.size == len(ours.getvalue())
-
-    def read(raw):
-        r = make_reader(io.BytesIO(raw))
-        s = r.get_summary()
-        got = [(ch.topic, m.log_time, m.publish_time, m.data, m.sequence)
-               for _, ch, m in r.iter_messages(log_time_order=False)]
-        meta = [(m.name, m.metadata) for m in r.iter_metadata()]
-        st = s.statistics
-        return (got, meta, {c.id: (c.topic, c.schema_id, c.metadata) for c in s.channels.values()},
-                {k: (v.name, v.data) for k, v in s.schemas.items()},
-                (st.message_count, dict(st.channel_message_counts), st.message_start_time, st.message_end_time,
-                 st.channel_count, st.schema_count, st.metadata_count))
-
-    raw = ours.getvalue()
-    assert read(raw) == read(ref.getvalue())
-    assert [m[3] for m in read(raw)[0]] == [d for _, _, d, _ in msgs]
-    assert {c.compression for c in make_reader(io.BytesIO(raw)).get_summary().chunk_indexes} == \
-        {"" if compression == "none" else "zstd"}
-    assert sum(1 for r in StreamReader(io.BytesIO(raw), validate_crcs=True).records) > 3000
-    _check_message_indexes(raw)
-
-
-def test_chunk_file_refuses_what_it_cannot_write(tmp_path):
-    import io
-
-    from ffcomp.service.recording.mcapfile import McapChunkFile
-
-    with pytest.raises(ValueError, match="compression"):
-        McapChunkFile(io.BytesIO(), compression="brotli")
-    f = McapChunkFile(io.BytesIO())
-    with pytest.raises(ValueError, match="schema 4"):
-        f.add_channel(1, "/a", "msgpack", 4, {})
-    with pytest.raises(ValueError, match="not declared"):
-        f.add_chunk(b"x" * 31, [9], [0], [0])
+def test_bad_options_are_refused(tmp_path):
     with pytest.raises(ValueError, match="zstd_level"):
         McapRecorder(tmp_path / "bad", zstd_level=0)
     with pytest.raises(ValueError, match="compression"):
@@ -349,45 +207,76 @@ def test_wire_bytes_are_recorded_as_they_are(tmp_path):
     assert r.message == codec.decode_predict_request(raw) and r.kind == "predict_request"
 
 
-def test_fast_linear_reader_matches_mcap_stream_reader(tmp_path):
-    """service.recording.linear yields what mcap's StreamReader yields, on a clean file and on the
-    same file cut at many points (a killed writer), and fails where it fails."""
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_seeking_and_non_seeking_readers_read_the_same_messages(tmp_path, compression):
+    """mcap's seeking reader (summary, chunk indexes) and its non-seeking one read the same
+    messages from a recorded file, in the order the recorder's own reader yields them, with
+    publish time = log time and per-channel sequences counting up."""
+    from mcap.reader import NonSeekingReader
 
-    from ffcomp.service.recording import linear
-
-    rec = McapRecorder(tmp_path / "log", flush_interval=0.01)
+    rec = McapRecorder(tmp_path, flush_interval=0.01, chunk_size=4096, compression=compression)
     sim = LiveSim(rec)
     sim.add("r1")
     sim.add("r2")
+    for _ in range(4):
+        sim.run(25, ["r1", "r2"])
+        assert rec.drain()
+    rec.close()
+    (path,) = tmp_path.glob("*.mcap")
+
+    def rows(it):
+        return [(ch.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data)) for _, ch, m in it]
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        seeking = rows(reader.iter_messages(log_time_order=False))
+        summary = reader.get_summary()
+    with open(path, "rb") as f:
+        streaming = rows(NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False))
+    ours = [(r.topic, r.log_time_ns, r.sequence) for r in LogSet.of([path]).records(decode=False)]
+    assert len(seeking) == sim.sent == summary.statistics.message_count
+    assert sorted(seeking) == sorted(streaming)
+    assert [(t, lt, s) for t, lt, _, s, _ in streaming] == ours
+    assert all(lt == pt for _, lt, pt, _, _ in seeking)
+    last: dict[str, int] = {}
+    for topic, _, _, seq, _ in streaming:
+        assert seq > last.get(topic, -1)
+        last[topic] = seq
+    assert len(summary.chunk_indexes) > 1
+    assert {c.compression for c in summary.chunk_indexes} == {"" if compression == "none" else compression}
+
+
+def test_a_file_cut_anywhere_reads_up_to_the_cut(tmp_path):
+    """A file cut at any byte (a killed writer) yields a prefix of the messages the whole file
+    holds, reports why it stopped, and never raises."""
+    rec = McapRecorder(tmp_path / "log", flush_interval=0.01, chunk_size=2048)
+    sim = LiveSim(rec)
+    sim.add("r1")
     for _ in range(5):
-        sim.run(20, ["r1", "r2"])
+        sim.run(20, ["r1"])
         assert rec.drain()
     rec.close()
     (path,) = (tmp_path / "log").glob("*.mcap")
     data = path.read_bytes()
-
-    def read(reader_records):
-        out, err = [], None
-        try:
-            for r in reader_records:
-                if isinstance(r, (Message, linear.RawMessage)):
-                    out.append(("m", r.channel_id, r.sequence, r.log_time, bytes(r.data)))
-                elif isinstance(r, (Channel, Schema)):
-                    out.append((type(r).__name__, r.id))
-        except Exception as exc:  # noqa: BLE001 - comparing which error, not handling it
-            err = type(exc).__name__
-        return out, err
-
-    for cut in [len(data)] + list(range(9, len(data), max(1, len(data) // 23))):
+    whole = [(r.topic, r.sequence) for r in LogSet.of([path]).records(decode=False)]
+    assert len(whole) == sim.sent
+    seen = set()
+    for cut in range(9, len(data), max(1, len(data) // 41)):
         part = tmp_path / "part.mcap"
         part.write_bytes(data[:cut])
-        with open(part, "rb") as f:
-            want, want_err = read(StreamReader(f, validate_crcs=True).records)
-        with open(part, "rb") as f:
-            got, got_err = read(linear.records(f))
-        assert got == want, f"cut at {cut}"
-        assert (got_err is None) == (want_err is None), (cut, got_err, want_err)
-        if cut == len(data):
-            assert got_err is None and sum(1 for g in got if g[0] == "m") == sim.sent
+        logs = LogSet.of([part])
+        got = [(r.topic, r.sequence) for r in logs.records(decode=False)]
+        assert got == whole[:len(got)], f"cut at {cut}"
+        assert not logs.reports[0].clean and logs.reports[0].error
+        seen.add(len(got))
+    assert len(seen) > 3  # the cuts fell in different chunks
+
+
+def test_recorders_implement_the_whole_protocol(tmp_path):
+    from ffcomp.service.hooks import NullRecorder, Recorder
+
+    with McapRecorder(tmp_path) as rec:
+        assert isinstance(rec, Recorder)
+        assert rec.position() == {"file": None, "log_time_ns": 0} and rec.drain()
+    null = NullRecorder()
+    assert isinstance(null, Recorder) and null.drain() and null.position()["file"] is None

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from ffcomp.service.hooks import NullRecorder
-from ffcomp.service.recording.persistence import Persistence, PersistenceOptions, add_arguments
+from ffcomp.service.persistence import Persistence, PersistenceOptions, add_arguments
 
 
 def _args(*argv: str) -> argparse.Namespace:

@@ -14,6 +14,7 @@ from conftest import free_port, open_client
 from ffcomp.schemas import codec
 from ffcomp.schemas.checks import validate
 from ffcomp.service.config import load_fleet, parse_fleet
+from ffcomp.service.recording.records import sample_record_of
 from ffcomp.service.robot import RobotSlot
 from ffcomp.service.worker import LearningWorker
 
@@ -32,8 +33,23 @@ class ListRecorder:
             message = codec.unpack(message)
         self.records.append((kind, robot, message, log_time_ns))
 
+    def record_pair(self, kinds: tuple[str, str], robot: str | None, request: bytes, reply: bytes,
+                    log_time_ns: int) -> None:
+        self.record(kinds[0], robot, request, log_time_ns)
+        self.record(kinds[1], robot, reply, log_time_ns)
+
+    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+        for s in samples:
+            self.record("sample", s[0], sample_record_of(s[1:]), log_time_ns)
+
     def stats(self) -> dict[str, Any]:
         return {"written": len(self.records), "dropped": 0, "write_errors": 0, "files": 0, "current_file": None}
+
+    def position(self) -> dict[str, Any]:
+        return {"file": None, "log_time_ns": self.records[-1][3] if self.records else 0}
+
+    def drain(self, timeout: float = 5.0) -> bool:
+        return True
 
     def close(self) -> None:
         self.closed = True

@@ -1,40 +1,35 @@
-"""Reading recordings back, including files whose writer crashed (no summary, no footer).
+"""Reading recordings back with the mcap package's public readers, crashed files included.
 
-The seeking reader needs the footer: on a crashed file it finds nothing. So each file is first
-probed with it (a clean file has a summary), then read linearly in file order (the fast pass of
-:mod:`ffcomp.service.recording.linear`, record for record what mcap's NonSeekingReader yields with
-log_time_order=False), which is the order the single writer thread wrote: every complete chunk
-is recovered and the torn tail (the chunk that was being written) ends the read with an error
-that is reported, not raised.
+A file whose writer was killed has no summary and no footer, and ends in the chunk that was being
+written (Foxglove's SDK leaves its length field unfilled: 0xFFFF..., which mcap's StreamReader
+refuses with RecordLengthLimitExceeded). So every file is read linearly in file order, the order
+the single writer thread wrote, with ``StreamReader``: every complete chunk is recovered, and the
+torn tail ends the read with an error that is reported, not raised. Clean files are also probed
+with the seeking reader (``make_reader``): a summary means the writer finished the file.
 """
 from __future__ import annotations
 
 import json
-import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+import struct
 from typing import Any, Iterable, Iterator
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.records import Channel, Footer, MessageIndex, Metadata, Schema
-from mcap.stream_reader import CRCValidationError
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 
-from ffcomp.service.recording import codec_bridge, linear
+from ffcomp.schemas import codec
 from ffcomp.service.recording.layout import log_files, parse_topic
 
-# What a torn or corrupt tail raises inside the mcap package (EndOfFile, RecordLengthLimitExceeded,
-# InvalidMagic are McapErrors; a half chunk fails CRC or decompression; short reads fail struct).
-_TAIL_ERRORS: tuple[type[BaseException], ...] = (McapError, CRCValidationError, struct.error, EOFError, ValueError, OSError)
-try:  # zstandard raises its own error type for a truncated frame
-    import zstandard
-
-    _TAIL_ERRORS = _TAIL_ERRORS + (zstandard.ZstdError,)
-except ImportError:  # pragma: no cover - zstandard is a dependency
-    pass
+# What a torn or corrupt tail raises inside the mcap package: McapErrors (EndOfFile,
+# RecordLengthLimitExceeded, InvalidMagic), a CRC mismatch (a ValueError), a short read inside a
+# record (struct.error), or zstandard's error for a cut frame.
+_TAIL_ERRORS: tuple[type[BaseException], ...] = (McapError, ValueError, struct.error, EOFError, OSError,
+                                                 zstandard.ZstdError)
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,8 +90,8 @@ STATE_EVENTS = frozenset({"config", "reset", "freeze", "unfreeze"})  # events th
 def covered_by(path: str | Path, taken_ns: dict[str, int]) -> bool:
     """True if a cleanly closed file holds nothing a rebuild needs after snapshots taken at
     ``taken_ns`` (robot → wall time ns): for every robot in it, no sample, request, reply or
-    observation after its snapshot (the chunk index bounds each channel's last time) and no
-    state-changing event after it (those are read through the seeking reader, by topic and time).
+    observation after its snapshot and no state-changing event after it (read through the
+    seeking reader, by topic and time).
     Files without a summary (a crashed writer) are never covered."""
     try:
         with open(path, "rb") as f:
@@ -104,26 +99,20 @@ def covered_by(path: str | Path, taken_ns: dict[str, int]) -> bool:
             summary = reader.get_summary()
             if summary is None or not summary.chunk_indexes:
                 return False
-            events: list[tuple[str, int]] = []
+            topics: dict[str, list[str]] = {}  # robot -> its topics in this file
             for ch in summary.channels.values():
                 parsed = parse_topic(ch.topic)
                 if parsed is None or parsed[1] is None:
                     continue  # server events and foreign topics say nothing about a model
-                kind, robot = parsed
-                if robot not in taken_ns:
+                if parsed[1] not in taken_ns:
                     return False  # a robot without a snapshot needs every file
-                if kind == "event":
-                    events.append((ch.topic, taken_ns[robot]))
-                    continue
-                since = taken_ns[robot]
-                for ci in summary.chunk_indexes:
-                    # the chunk's time range bounds this channel's messages; where it reaches past
-                    # the snapshot, the channel's message index in that chunk has the exact times
-                    if ci.message_end_time >= since and ch.id in ci.message_index_offsets:
-                        if _last_index_time(f, ci.message_index_offsets[ch.id]) >= since:
-                            return False
-            for topic, since in events:
-                for _schema, ch, msg in reader.iter_messages(topics=[topic], starting_at=since, log_time_order=False):
+                topics.setdefault(parsed[1], []).append(ch.topic)
+            for robot, names in topics.items():
+                # the seeking reader opens only the chunks that reach past the snapshot
+                for _schema, ch, msg in reader.iter_messages(topics=names, starting_at=taken_ns[robot],
+                                                             log_time_order=False):
+                    if not ch.topic.endswith("/event"):
+                        return False
                     ev = _decode(msg.data, ch.message_encoding)
                     if not isinstance(ev, dict) or ev.get("event") in STATE_EVENTS:
                         return False
@@ -132,19 +121,9 @@ def covered_by(path: str | Path, taken_ns: dict[str, int]) -> bool:
     return True
 
 
-def _last_index_time(f: Any, offset: int) -> int:
-    """Newest log time in the MessageIndex record at ``offset`` (times only, nothing decompressed)."""
-    f.seek(offset)
-    stream = ReadDataStream(f)
-    if stream.read1() != Opcode.MESSAGE_INDEX:
-        raise McapError(f"no message index at offset {offset}")
-    stream.read8()  # record length
-    return max((t for t, _ in MessageIndex.read(stream).records), default=0)
-
-
 def _decode(data: bytes, encoding: str) -> Any:
     if encoding == "msgpack":
-        return codec_bridge.decode_record(data)
+        return codec.unpack(data)
     if encoding == "json":
         return json.loads(data)
     raise ValueError(f"unsupported message encoding {encoding!r}")
@@ -173,8 +152,8 @@ def read_file(
     first = last = None
     with open(p, "rb") as f:
         try:
-            for record in linear.records(f):
-                if type(record) is linear.RawMessage:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if type(record) is Message:
                     if record.channel_id not in channels:
                         raise McapError(f"message on unknown channel {record.channel_id}")
                     ch = channels[record.channel_id]

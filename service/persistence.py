@@ -15,7 +15,7 @@ How `ffcomp serve` uses it (service/cli.py)::
     server = Server(..., recorder=persist.open_recorder(), snapshot_hook=persist.snapshot_hook)
     persist.attach(server)   # restore (before anything is recorded), hooks, periodic snapshots
 
-and what the server records for an exact rebuild (service/recording/rebuild.py): the robot's
+and what the server records for an exact rebuild (service/rebuild.py): the robot's
 ``config`` event on creation (``on_robot_created``), every learned ``sample`` (worker), and
 reset/freeze/unfreeze as robot events recorded by the worker with the exact sample index n.
 At shutdown (``on_stop``, after the worker has published everything) the changed models are
@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from ffcomp.service.compensator import Compensator
-from ffcomp.service.hooks import NullRecorder
+from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.recording.records import config_event, robot_event
 from ffcomp.service.recording.writer import McapRecorder
 from ffcomp.service.recovery import recover
@@ -98,7 +98,7 @@ class Persistence:
         self.opts = opts
         self.server_id = server_id
         self._on_event = on_event
-        self.recorder: Any = NullRecorder()
+        self.recorder: Recorder = NullRecorder()
         self.store = SnapshotStore(opts.snapshot_dir) if opts.snapshot_dir is not None else None
         self._periodic: Periodic | None = None
         self._snapshotted: dict[str, int] = {}  # robot -> published version last written
@@ -112,7 +112,7 @@ class Persistence:
         return cls(PersistenceOptions.from_args(args), server_id, on_event)
 
     # ------------------------------------------------------------------------ start
-    def open_recorder(self) -> Any:
+    def open_recorder(self) -> Recorder:
         """Create the recorder (its file is opened on the first message, after restore()).
 
         With --no-record this is the server's NullRecorder, so the server skips recording
@@ -227,8 +227,7 @@ class Persistence:
         return {"written": done, "failed": failed}
 
     def _position(self) -> dict[str, Any] | None:
-        pos = getattr(self.recorder, "position", None)
-        return pos() if pos is not None else None
+        return self.recorder.position() if self.opts.log_dir is not None else None
 
     # ------------------------------------------------------------------------ reports, stop
     def stats(self) -> dict[str, Any]:

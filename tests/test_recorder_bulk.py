@@ -1,17 +1,13 @@
-"""The recorder's bulk paths: samples framed column by column (framing.py), record_pair and
-record_samples, against what record() with the same messages writes."""
+"""The recorder's bulk calls, record_pair and record_samples, against what record() with the same
+messages writes; what the writer cannot encode is counted; queue order is file order."""
 from __future__ import annotations
 
-import math
 import struct
 import time
 
-import msgpack
 import numpy as np
-import pytest
 
 from ffcomp.service.recording import McapRecorder
-from ffcomp.service.recording.framing import frame_samples
 from ffcomp.service.recording.reader import LogSet
 from ffcomp.service.recording.records import sample_record
 
@@ -39,55 +35,6 @@ def _sample(rng, cid, n_state, n_axes, **over):
 def _as_tuple(s):
     return (s["cid"], s["t"], s["n"], s["t_cmd"], s["t_meas"], s["seq"], s["state"], s["delta_v"], s["v_meas"],
             s["label"], s["error"], s["learned"])
-
-
-def _frame(samples, seqs):
-    """frame_samples of these _sample dicts: the worker's tuples, and their channels and log times."""
-    return frame_samples([("r", *_as_tuple(s)[2:]) for s in samples], [s["cid"] for s in samples],
-                         [s["t"] for s in samples], seqs)
-
-
-def test_framed_samples_decode_to_exactly_the_sample_record():
-    """Two robot classes in one batch, extreme floats and ints: every framed record is an MCAP
-    message record whose body decodes (msgpack) to sample_record's dict, key order, types and float
-    bits included."""
-    rng = np.random.default_rng(7)
-    specials = np.array([np.nan, -np.nan, np.inf, -np.inf, -0.0, 5e-324, 1.7976931348623157e308, 0.1])
-    samples = [_sample(rng, 1 + i % 5, 6 if i % 3 else 8, 3) for i in range(40)]
-    samples[4]["state"][:] = specials[:6]
-    samples[3]["state"][:] = specials
-    samples[7].update(n=2**64 - 1, seq=0, t_cmd=-0.0, t_meas=math.inf, learned=True)
-    samples[5].update(n=1, seq=2**64 - 1, t_cmd=7, t=0)  # an int time (a client's) becomes a float, like sample_record
-    samples.append(_sample(rng, 9, 1, 1))
-    seqs = [100 + i for i in range(len(samples))]
-    got = {}
-    for records, cids, times, offsets in _frame(samples, seqs):
-        assert len(cids) == len(times) == len(offsets)
-        ends = list(offsets[1:]) + [len(records)]
-        for cid, t, a, b in zip(cids.tolist(), times.tolist(), offsets.tolist(), ends):
-            op, length, ch, seq, log_time, pub = struct.unpack_from("<BQHIQQ", records, a)
-            assert (op, ch, log_time, pub) == (0x05, cid, t, t) and length == b - a - 9
-            got[seq] = msgpack.unpackb(records[a + 31:b])
-    assert sorted(got) == seqs
-    for s, seq in zip(samples, seqs):
-        want = sample_record(s["n"], t_cmd=s["t_cmd"], t_meas=s["t_meas"], seq=s["seq"], state=s["state"],
-                             delta_v=s["delta_v"], v_meas=s["v_meas"], label=s["label"], error=s["error"],
-                             learned=s["learned"])
-        assert list(got[seq]) == list(want)
-        assert _canonical(got[seq]) == _canonical(want)
-
-
-@pytest.mark.parametrize("bad", [
-    {"n": 2**64}, {"seq": -1}, {"seq": np.int64(-1)}, {"n": 2.0}, {"t_cmd": "soon"}, {"t_meas": None},
-    {"t": -1}, {"t": 1.5}, {"v_meas": np.zeros(4)}, {"label": np.zeros(2)}, {"error": np.array([None] * 3)},
-])
-def test_values_outside_the_fixed_layout_are_refused(bad):
-    """Whatever the layout cannot hold exactly is refused (the recorder then goes through msgpack
-    one by one), never wrapped, truncated or misaligned: one bad sample among good ones suffices."""
-    rng = np.random.default_rng(1)
-    good = [_sample(rng, 1, 6, 3) for _ in range(3)]
-    with pytest.raises(ValueError):
-        _frame(good + [_sample(rng, 1, 6, 3, **bad)], [1, 2, 3, 4])
 
 
 def _read(path):
@@ -128,10 +75,9 @@ def test_pair_and_batch_calls_log_what_single_records_log(tmp_path):
     assert bulk.stats()["written"] == single.stats()["written"] == 200 * 2 + 100
 
 
-def test_samples_the_layout_cannot_hold_are_encoded_one_by_one_or_counted(tmp_path):
-    """A batch with a value outside the fixed layout is recorded through msgpack one by one: what
-    msgpack can encode is written (a negative seq), what it cannot (n beyond uint64) is counted as
-    an encode error, reported in the log, and nothing else is lost."""
+def test_samples_msgpack_cannot_encode_are_counted_and_the_rest_written(tmp_path):
+    """What msgpack can encode is written (a negative seq), what it cannot (n beyond uint64) is
+    counted as an encode error, reported in the log, and nothing else is lost."""
     rng = np.random.default_rng(4)
     rec = McapRecorder(tmp_path, flush_interval=0.01)
     ok = _sample(rng, 0, 6, 3, n=1)
