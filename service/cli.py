@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ffcomp.service.persistence import add_arguments as add_persistence_args
 
     add_persistence_args(p)
+    from ffcomp.service.liveview import add_arguments as add_liveview_args
+
+    add_liveview_args(p)
     return p
 
 
@@ -90,8 +93,14 @@ def serve_main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
+        recorder = persist.open_recorder()
+        if args.foxglove is not None:  # the live view sits in front of the recorder
+            from ffcomp.service.liveview import LiveView
+
+            recorder = LiveView(recorder, port=args.foxglove)
+            log.info("live view for Foxglove on ws://127.0.0.1:%d", recorder.port)
         server = Server(fleet, zconf, prefix=args.prefix, server_id=server_id,
-                        recorder=persist.open_recorder(), snapshot_hook=persist.snapshot_hook)
+                        recorder=recorder, snapshot_hook=persist.snapshot_hook)
         persist.attach(server)  # restore models (snapshots + logs), hooks, periodic snapshots
         # Everything that exists once the server is up (modules, compiled kernels, restored models)
         # lives as long as the process: out of the cyclic collector's reach, a full collection no

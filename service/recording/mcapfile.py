@@ -36,17 +36,17 @@ class McapFile:
         self._writer = foxglove.open_mcap(path, context=self._context, writer_options=options)
         self._writer.write_metadata("ffcomp", metadata)
         self._writer.flush()
-        self._channels: dict[int, foxglove.Channel] = {}
+        self.channels: dict[int, foxglove.Channel] = {}  # the recorder's channel id -> this file's channel
         self.size = path.stat().st_size
 
     def channel(self, key: int, topic: str, encoding: str, schema: tuple[str, str, bytes],
                 metadata: dict[str, str]) -> foxglove.Channel:
         """The file's channel for ``key`` (the recorder's channel id), created on first use;
         ``schema`` = (name, encoding, data)."""
-        ch = self._channels.get(key)
+        ch = self.channels.get(key)
         if ch is None:
             name, schema_encoding, data = schema
-            ch = self._channels[key] = foxglove.Channel(
+            ch = self.channels[key] = foxglove.Channel(
                 topic, message_encoding=encoding, context=self._context, metadata=metadata,
                 schema=foxglove.Schema(name=name, encoding=schema_encoding, data=data))
         return ch
@@ -71,6 +71,6 @@ class McapFile:
             self._writer.close()
             self.size = self.path.stat().st_size
         finally:
-            for ch in self._channels.values():
+            for ch in self.channels.values():
                 ch.close()
-            self._channels.clear()
+            self.channels.clear()

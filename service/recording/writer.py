@@ -359,7 +359,8 @@ class McapRecorder:
                 self._dropped_io += 1
                 return
         try:
-            f.channel(ch.id, ch.topic, MESSAGE_ENCODING, _schema(ch.kind), ch.metadata).log(data, log_time=t)
+            fch = f.channels.get(ch.id) or f.channel(ch.id, ch.topic, MESSAGE_ENCODING, _schema(ch.kind), ch.metadata)
+            fch.log(data, log_time=t)
         except Exception as exc:  # the SDK refused it: the file is done for
             self._pending += 1
             self._fail(exc)
