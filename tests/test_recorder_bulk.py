@@ -6,6 +6,7 @@ import struct
 import time
 
 import numpy as np
+import pytest
 
 from ffcomp.service.recording import McapRecorder
 from ffcomp.service.recording.reader import LogSet
@@ -130,3 +131,30 @@ def test_a_record_queued_before_a_sample_stays_before_it_in_the_file(tmp_path):
     rec.close()
     order = [r.kind for r in LogSet.of([tmp_path]).records() if r.robot == "r1"]
     assert order == ["event", "sample"]
+
+
+def test_a_record_with_a_log_time_that_is_not_a_uint64_is_counted_and_its_neighbours_written(tmp_path):
+    rec = McapRecorder(tmp_path, flush_interval=0.01)
+    for i, t in enumerate([10, 1.5, 11, -1, 2**64, True, np.uint64(12)]):  # a numpy int is a time too
+        rec.record("event", None, {"v": 1, "event": f"e{i}"}, t)
+    rec.close()
+    st = rec.stats()
+    assert st["encode_errors"] == 4 and st["written"] == 4  # three good ones and the drop report
+    records = list(LogSet.of([tmp_path]).records())
+    assert [r.message["event"] for r in records] == ["e0", "e2", "e6", "drop"]
+    assert [r.sequence for r in records] == [1, 2, 3, 4]  # a refused record takes no sequence number
+    assert [r.log_time_ns for r in records][:3] == [10, 11, 12]
+
+
+def test_record_samples_refuses_what_is_not_a_batch_and_queues_nothing_for_no_samples(tmp_path):
+    rec = McapRecorder(tmp_path, flush_interval=0.01)
+    sample = ("r1", 1, 0.5, 0.6, 1, np.zeros(6), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), True)
+    with pytest.raises(TypeError):
+        rec.record_samples([sample], (5,))
+    with pytest.raises(TypeError):
+        rec.record_samples([list(sample)], 5)
+    rec.record_samples([], 6)
+    assert rec.stats()["queued"] == 0
+    rec.record_samples([sample], 7)
+    rec.close()
+    assert [(r.kind, r.log_time_ns) for r in LogSet.of([tmp_path]).records()] == [("sample", 7)]
