@@ -33,9 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(p)
-    from ffcomp.service.recording.persistence import add_arguments as add_persistence_args
+    from ffcomp.service.persistence import add_arguments as add_persistence_args
 
     add_persistence_args(p)
+    from ffcomp.service.liveview import add_arguments as add_liveview_args
+
+    add_liveview_args(p)
     return p
 
 
@@ -71,7 +74,7 @@ def serve_main(argv: list[str]) -> int:
         print(f"ffcomp serve: {exc}", file=sys.stderr)
         return 2
 
-    from ffcomp.service.recording.persistence import Persistence
+    from ffcomp.service.persistence import Persistence
     from ffcomp.service.server import default_server_id
 
     server_id = args.server_id or default_server_id()
@@ -125,8 +128,14 @@ def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, per
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
+        recorder = persist.open_recorder()
+        if args.foxglove is not None:  # the live view sits in front of the recorder
+            from ffcomp.service.liveview import LiveView
+
+            recorder = LiveView(recorder, port=args.foxglove)
+            log.info("live view for Foxglove on ws://127.0.0.1:%d", recorder.port)
         server = Server(fleet, zconf, prefix=args.prefix, server_id=server_id,
-                        recorder=persist.open_recorder(), snapshot_hook=persist.snapshot_hook)
+                        recorder=recorder, snapshot_hook=persist.snapshot_hook)
         persist.attach(server)  # restore models (snapshots + logs), hooks, periodic snapshots
         # Everything that exists once the server is up (modules, compiled kernels, restored models)
         # lives as long as the process: out of the cyclic collector's reach, a full collection no

@@ -26,7 +26,6 @@ from typing import Any, Callable
 import numpy as np
 
 from ffcomp.service.hooks import NullRecorder, Recorder
-from ffcomp.service.recording.records import sample_record_of
 from ffcomp.service.pairing import Command
 from ffcomp.service.robot import RobotSlot
 
@@ -51,9 +50,7 @@ class LearningWorker:
         self.summary_interval = summary_interval
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
-        # the MCAP recorder takes the samples' values as they are, a batch per call (framed in bulk
-        # later); any other Recorder gets each "sample" record as a dict through record()
-        self._record_samples = getattr(self.recorder, "record_samples", None) or self._samples_as_records
+        self._record_samples = self.recorder.record_samples  # the samples' values as they are, a batch per call
         self._learned: list[tuple] = []  # this batch's samples, recorded when it ends
         self._slots = slots
         self._queue: deque[tuple[RobotSlot, Any]] = deque()
@@ -239,10 +236,6 @@ class LearningWorker:
             log.warning("robot %s: %s", slot.robot, message)
             self.recorder.record("event", slot.robot, {"v": 1, "event": event, "message": message,
                                                        "detail": {"n": slot.n, **detail}}, time.time_ns())
-
-    def _samples_as_records(self, samples: list[tuple], log_time_ns: int) -> None:
-        for s in samples:
-            self.recorder.record("sample", s[0], sample_record_of(s[1:]), log_time_ns)
 
     def _apply(self, c: ControlOp) -> None:
         try:
