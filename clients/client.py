@@ -39,10 +39,10 @@ Control-loop guarantees
   it. A dead server needs none of this (Zenoh answers "no replies" at once). ``backoff_after=0``
   disables it.
 
-Zenoh QoS (measured: reference zenoh_mcap.md §2a/§2b, and bench service's ``qos`` section)
+Zenoh QoS (measured by bench service's ``qos`` section)
 -------------------------------------------------------------------------------------------
 * predict: one declared querier per robot, priority ``INTERACTIVE_HIGH``, ``express=False`` by
-  default. INTERACTIVE_HIGH alone removes the ~2 ms p99 batching tail (reference §2a: p99 0.47-1.3 ms,
+  default. INTERACTIVE_HIGH alone removes the ~2 ms p99 batching tail (p99 0.47-1.3 ms,
   like express); express gives the same single-robot latency but makes each ``get()`` a
   synchronous write costing ~100 µs of the caller's CPU (interleaved run on this machine: 119 µs
   against 17 µs per get; 16 robots pipelined: 4.2 ms per tick against 1.3 ms). ``express=True``

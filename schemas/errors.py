@@ -1,7 +1,7 @@
 """Exceptions of the wire contract. Each subclasses a builtin so callers can catch either."""
 from __future__ import annotations
 
-# Error codes carried by ErrorReply.code (WIRE.md). "unknown_robot" and "unavailable" extend the
+# Error codes carried by ErrorReply.code (docs/wire.md). "unknown_robot" and "unavailable" extend the
 # v1 list additively: an admin op on a robot the server has never seen, and an op whose backing
 # feature is not configured (e.g. snapshot without a snapshot directory).
 ERROR_CODES: tuple[str, ...] = (

@@ -1,4 +1,4 @@
-"""What the server calls out to: the Recorder (WIRE.md) and the snapshot hook.
+"""What the server calls out to: the Recorder (docs/wire.md) and the snapshot hook.
 
 The MCAP recorder (service.recording) implements :class:`Recorder`; :class:`NullRecorder` is the
 "recording disabled" implementation. Both are called from the server's threads and must never

@@ -1,12 +1,12 @@
 """The compensation server over Zenoh: predict and admin queryables, observe subscriber.
 
 Threads: zenoh-python runs each declared entity's Python callback on its own thread (the
-"indirect" callback mode, reference §1.4), so predict, observe, admin and fleet never queue
+"indirect" callback mode, measured with zenoh-python 1.10), so predict, observe, admin and fleet never queue
 behind each other in Python; the learning worker (service.worker) is one more thread. Predict
 never waits for it: it reads the robot's published immutable model (service.robot).
 
 Every callback catches everything: an exception escaping a queryable callback would finalize
-the query with 0 replies (reference §1.2), so errors always become ``reply_err`` ErrorReplies.
+the query with 0 replies (zenoh-python 1.10), so errors always become ``reply_err`` ErrorReplies.
 """
 from __future__ import annotations
 

@@ -79,7 +79,7 @@ class OmniDisturbance:
         return replace(self, blocked_wheel=None)
 
 
-#: the constant wheel disturbance used by the tracking experiment (sizes after sim_facts table A:
+#: the constant wheel disturbance used by the tracking experiment (sizes after docs/sim_facts.md:
 #: sideways/forward slip of the real robot, a few % of per-wheel spread, Sumatra's ω += 0.5·vy²)
 TRACKING_DISTURBANCE = OmniDisturbance(
     wheel_gain=(0.92, 1.06, 0.95, 1.04),
@@ -99,7 +99,7 @@ class OmniParams:
     substeps: int = 10
     """physics substeps per tick (1 ms)"""
     motor_tau: float = 0.025
-    """first-order wheel speed lag (s) [assumption, sim_facts 0.02–0.03]"""
+    """first-order wheel speed lag (s) [assumption, docs/sim_facts.md: 0.02–0.03]"""
     acc_max_xy: float = 10.0
     """firmware cap on the change of the xy command (m/s²)"""
     acc_max_w: float = 100.0

@@ -90,7 +90,7 @@ def seed_sequence(seed: int, scenario: str, *keys: int) -> np.random.SeedSequenc
 class SSLLink:
     cmd_delay: float = 0.07
     meas_delay: float = 0.03
-    """together τ = 0.1 s (paper); the split is an assumption (sim_facts table A)"""
+    """together τ = 0.1 s (paper); the split is an assumption (docs/sim_facts.md)"""
     sigma_xy: float = 0.0013
     sigma_theta: float = 0.01
     """vision noise (ER-Force 'realistic' preset)"""
@@ -108,7 +108,7 @@ class TrackedLink:
     sigma_theta: float = 0.003
     """SLAM pose noise [assumption]"""
     sigma_imu: float = 0.01
-    """roll/pitch noise (rad) [assumption, sim_facts table B]"""
+    """roll/pitch noise (rad) [assumption, docs/sim_facts.md]"""
 
     @property
     def tau(self) -> float:

@@ -17,7 +17,7 @@ from ffcomp.service.learners.state import pack_array, unpack_array
 
 DATA = Path(__file__).parent / "data" / "lwpr"
 
-# Settings of the two golden traces (reference/lwpr.md, end); everything else default.
+# Settings of the two golden traces (tests/data/lwpr); everything else default.
 GOLDEN: dict[str, dict[str, Any]] = {
     "cross_A_brief_fixed": {"init_D": 50.0},
     "cross_B_example_c": {"init_D": 50.0, "init_alpha": 250.0, "w_gen": 0.2},
@@ -210,7 +210,7 @@ def test_every_path_learns_the_cross_and_stays_finite(path: str, settings: dict[
 def test_full_metric_with_meta_matches_the_reference_statistics() -> None:
     """The reference's Matlab-test settings (init_D = 25·I, init_alpha = 250, w_gen = 0.2, full D,
     meta) on a fixed 500-sample set × 20 epochs, N(0, 0.1²): the C library gives test nMSE
-    0.040 ± 0.005 and 40.8 ± 2.7 RFs over 10 seeds (reference/lwpr.md). Our mean over 3 seeds
+    0.040 ± 0.005 and 40.8 ± 2.7 RFs over 10 seeds (the reference C library). Our mean over 3 seeds
     must lie within the spread of a 3-seed mean (with margin), and meta must beat plain."""
     def run(meta: bool, seed: int) -> tuple[float, int]:
         lw = LWPR(2, 1, init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False, meta=meta)

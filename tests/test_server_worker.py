@@ -1,5 +1,5 @@
 """The server's learning side in-process: delay pairing in the worker, the drop-oldest policy,
-torn-read freedom of predict, and what the server hands to its Recorder (WIRE.md interface)."""
+torn-read freedom of predict, and what the server hands to its Recorder (docs/wire.md interface)."""
 from __future__ import annotations
 
 import threading

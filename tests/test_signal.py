@@ -19,7 +19,7 @@ from ffcomp.schemas import codec, keys
 from ffcomp.schemas.zconf import client_config
 from ffcomp.service import replay as replay_mod
 from ffcomp.service.config import parse_fleet
-from ffcomp.service.recording.persistence import Persistence, PersistenceOptions
+from ffcomp.service.persistence import Persistence, PersistenceOptions
 from ffcomp.service.server import Server
 from test_recorder_support import state_bytes
 

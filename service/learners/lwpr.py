@@ -14,7 +14,7 @@ anything).  The kernels have fixed signatures and compile when this module is fi
 ~18 s of CPU once per installation, afterwards loaded from numba's on-disk cache (~0.3 s), so
 no sample ever waits for the compiler.
 
-Decisions where the reference is quirky (reference §1.9):
+Decisions where the reference C library is quirky:
 
 * **Pruning rule.** When the second-highest activation exceeds ``w_prune`` the C library deletes
   the RF with the *smaller* trace(D), i.e. the *wider* one; the Matlab code and the documentation

@@ -1,6 +1,6 @@
 """Recursive least squares: a linear model with bias, one shared covariance, forgetting.
 
-Faithful to OTL's ``RLS`` (reference: sogp_rls.md §2) in every respect but the default
+Faithful to OTL's ``RLS`` in every respect but the default
 forgetting mode:
 
 * regressor φ = [x + dither; 1] (bias last), weights start at 0, P₀ = I/δ;

@@ -148,7 +148,7 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
                       "overcompensation the paper describes. With λ = 0.99 its memory is ~100 samples (1 s): the "
                       "linear model keeps re-fitting the last second of the path and applies that fit to the next "
                       "part, so the compensation chases the error; exponential forgetting also winds the covariance "
-                      "up in the input directions the path does not excite (reference sogp_rls.md §4)."
+                      "up in the input directions the path does not excite."
                       if ok_osc_otl else ".") + "\n")
     out.append(f"- *oscillates / does not converge* with our default RLS (`rls`): {_verdict(ok_osc)}. "
                + ("" if ok_osc else
@@ -157,7 +157,7 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
                   "between iterations. "
                   + ("What separates it from `rls_otl` is only the forgetting: λ = 0.999 (memory ~10 s) with "
                      "forgetting towards the prior (P ≤ P₀), which keeps the covariance bounded on these rank-deficient inputs "
-                     "(reference sogp_rls.md §4), versus λ = 0.99 (~1 s) with exponential forgetting. " if osc_otl else
+                     "versus λ = 0.99 (~1 s) with exponential forgetting. " if osc_otl else
                      "Its λ = 0.999 (memory ~10 s) and its forgetting towards the prior keep it from chasing the error "
                      "(the full run compares OTL's λ = 0.99 exponential forgetting). ")
                   + "The "
