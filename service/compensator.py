@@ -38,6 +38,7 @@ from ffcomp.service.learners import Learner, from_state, make
 from ffcomp.service.learners.base import check_positive_array
 
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
+GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
 
 
@@ -143,6 +144,9 @@ class LearnResult:
     """ε = v_meas − v_des (unclipped)"""
     learned: bool
     """False when frozen (the label is computed but not learned)"""
+    restored: bool = False
+    """the model predicted a non-finite Δv for this state and was put back to its last good state
+    (or a fresh one) before learning the sample"""
 
 
 @dataclass
@@ -152,6 +156,8 @@ class _Stats:
     err_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     err_count: int = 0
     n_nonfinite: int = 0
+    n_restored: int = 0
+    """times the model went non-finite and was put back to its last good state"""
     error_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     """per axis: paired samples (learned or frozen) whose |ε| exceeded error_clip"""
     label_clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -193,6 +199,9 @@ class Compensator:
         self._stats = _Stats.fresh(s.n_axes)
         self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z) if s.guard else None
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
+        self._good: tuple[Learner, Learner | None] | None = None
+        """copies of learner and residual taken while they predicted finite values (never mutated:
+        a restore copies them again, so copies of the compensator may share them)"""
 
     def copy(self) -> "Compensator":
         """A copy that shares nothing mutable with this one (settings and bound vectors are never
@@ -291,12 +300,20 @@ class Compensator:
         y = lab / self._out_bounds
         learning = not self.frozen
         guarding = self.guard is not None and learning  # frozen: the guard's gains stay as they are
-        # the learner's prediction for this state before it learns the sample: the residual's
-        # target and (with the residual's) the guard's prequential evidence
-        slow = self.learner.predict(x) if guarding or (learning and self.residual is not None) else None
-        p = None
-        if guarding:
+        restored = False
+        p = slow = None
+        if learning:
+            # the model's prediction for this state before it learns the sample: the residual's
+            # target, the guard's prequential evidence, and the check that the model is still sound
+            slow = self.learner.predict(x)
             p = slow + self.residual.predict(x) if self.residual is not None else slow
+            if not np.isfinite(p).all():
+                self._restore_good()
+                restored = True
+                slow = self.learner.predict(x)
+                p = slow + self.residual.predict(x) if self.residual is not None else slow
+            elif self._stats.n_learned % GOOD_EVERY == 0:
+                self._good = (self.learner.copy(), self.residual.copy() if self.residual is not None else None)
         if learning:
             # The learner may still refuse the sample (e.g. RLS: magnitudes beyond 1e100), so the
             # statistics are touched only after it accepted: a refused sample changes nothing.
@@ -307,7 +324,7 @@ class Compensator:
         else:
             self._stats.n_frozen_skipped += 1
         self._track_error(err, lab)
-        if p is not None and np.isfinite(p).all():
+        if guarding and np.isfinite(p).all():
             self._stats.prediction_clipped += np.abs(p) > 1.0
             moving = not (s.zero_if_v_des_zero and not any(st[: s.n_axes].tolist()))
             # the error without compensation in a unit-gain loop, from the clipped error the label
@@ -315,7 +332,20 @@ class Compensator:
             # cannot overflow the guard's sums
             e0 = (np.clip(err, -self._err_clip, self._err_clip) - dva) / self._out_bounds
             self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving))
-        return LearnResult(lab, err, learning)
+        return LearnResult(lab, err, learning, restored)
+
+    def _restore_good(self) -> None:
+        """The learner (or the residual) went non-finite: back to the last good copies, or fresh."""
+        self._stats.n_restored += 1
+        if self._good is None:
+            self.learner.reset()
+            if self.residual is not None:
+                self.residual.reset()
+            return
+        learner, residual = self._good
+        self.learner = learner.copy()
+        if self.residual is not None and residual is not None:
+            self.residual = residual.copy()
 
     def _track_error(self, err: np.ndarray, lab: np.ndarray) -> None:
         st = self._stats
@@ -371,6 +401,7 @@ class Compensator:
             "compensating": self.trained,
             "frozen_skipped": st.n_frozen_skipped,
             "nonfinite_predictions": st.n_nonfinite,
+            "restored_nonfinite": st.n_restored,
             "error_rms": self.error_rms,
             "guard": self.guard.summary() if self.guard is not None else None,
             "residual": self.residual is not None,
@@ -391,6 +422,10 @@ class Compensator:
             "residual": self.residual.get_state() if self.residual is not None else None,
             "guard": self.guard.get_state() if self.guard is not None else None,
             "clips": {k: getattr(st, k).tolist() for k in ("error_clipped", "label_clipped", "prediction_clipped")},
+            "restored": st.n_restored,
+            "good": None if self._good is None else {
+                "learner": self._good[0].get_state(),
+                "residual": self._good[1].get_state() if self._good[1] is not None else None},
         }
 
     @classmethod
@@ -436,6 +471,11 @@ class Compensator:
                     raise StateError("compensator guard state does not match settings.guard")
                 if comp.guard is not None:
                     comp.guard.set_state(state["guard"])
+                stats.n_restored = int(state.get("restored", 0))
+                good = state.get("good")
+                if good is not None:
+                    comp._good = (from_state(good["learner"]),
+                                  from_state(good["residual"]) if good["residual"] is not None else None)
             comp._stats = stats
         except (KeyError, TypeError, AttributeError, ValueError) as exc:
             raise StateError(f"cannot restore compensator state: {exc}") from exc

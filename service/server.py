@@ -32,6 +32,7 @@ from ffcomp.service.worker import LearningWorker
 
 log = logging.getLogger("ffcomp.server")
 
+WATCH_SERVERS_S = 5  # s between looks at the other servers' tokens on this prefix
 KEY_CACHE = 65_536  # distinct keys remembered; beyond that they are parsed on every message
 ENC_MSGPACK = zenoh.Encoding(keys.ENC_MSGPACK)
 ENC_JSON = zenoh.Encoding(keys.ENC_JSON)
@@ -105,6 +106,10 @@ class Server:
         self._started_ns = 0
         self._stopped = False
         self._robot_of_key: dict[str, str] = {}  # valid predict/observe key -> robot id (parse once)
+        self.other_servers: set[str] = set()
+        self._watcher: threading.Thread | None = None
+        self._servers_lock = threading.Lock()  # the subscriber's and the watcher's threads both report
+        """ids of other servers on the same prefix: both would answer and learn every robot"""
         self._stats_key = f"{keys.server_token_key(self.server_id, self.prefix)}/stats"
 
     # ------------------------------------------------------------------ lifecycle
@@ -129,6 +134,13 @@ class Server:
             "server": self.server_id, "prefix": p, "pid": os.getpid(), "zid": str(s.zid()),
         })
         self._event("config", f"fleet from {self.config.source}", self.config.to_dict())
+        # Another server on this prefix would answer every predict too and learn every robot
+        # twice over, each its own model: both see each other's token and say so. The subscriber
+        # hears tokens that come and go; a look at the tokens every few seconds finds the ones
+        # that were there before this session's links were up.
+        self._entities.append(s.liveliness().declare_subscriber(keys.server_wildcard(p), self._on_server_token))
+        self._watcher = threading.Thread(target=self._watch_servers, name="ffcomp-servers", daemon=True)
+        self._watcher.start()
         # Announce last: once the token is visible every endpoint is declared.
         self._token = s.liveliness().declare_token(keys.server_token_key(self.server_id, p))
         log.info("ffcomp server %s serving %s/** (fleet %s)", self.server_id, p, self.config.source)
@@ -140,6 +152,8 @@ class Server:
             return
         self._stopped = True
         self.gc_pauses.uninstall()
+        if self._watcher is not None:
+            self._watcher.join(timeout=2.0)  # it looks at _stopped every 0.1 s (a get lasts 1 s at most)
         if self.session is None:  # start() failed before the session opened
             self.worker.stop(timeout=5.0)
             self.recorder.close()
@@ -193,6 +207,43 @@ class Server:
         log.info("robot %s evicted (never learned, silent; server.max_robots reached)", slot.robot)
         self._event("evict", f"robot {slot.robot} evicted: untrained and silent, its place was needed",
                     {"evicted_total": self.fleet.evicted}, slot.robot)
+
+    def _on_server_token(self, sample: Any) -> None:
+        try:
+            other = str(sample.key_expr).rsplit("/", 1)[-1]
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._other_server(other, present=True)
+            else:
+                self._other_server(other, present=False)
+        except Exception:  # diagnostics must never take the server down
+            log.exception("liveliness sample")
+
+    def _watch_servers(self) -> None:
+        while not self._stopped:
+            try:
+                seen = {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                        for r in self.session.liveliness().get(keys.server_wildcard(self.prefix), timeout=1.0)
+                        if r.ok is not None}
+                for other in seen - self.other_servers:
+                    self._other_server(other, present=True)
+            except Exception:  # the session is closing, or a passing fault: look again later
+                pass
+            for _ in range(WATCH_SERVERS_S * 10):
+                if self._stopped:
+                    return
+                time.sleep(0.1)
+
+    def _other_server(self, other: str, present: bool) -> None:
+        with self._servers_lock:
+            if other == self.server_id or present == (other in self.other_servers):
+                return
+            (self.other_servers.add if present else self.other_servers.discard)(other)
+        if present:
+            log.warning("another ffcomp server, %s, serves prefix %s/**: both answer and learn every robot. "
+                        "Give each server its own --prefix.", other, self.prefix)
+            self._event("other_server", f"server {other} also serves {self.prefix}/**", {"server": other})
+        else:
+            self._event("other_server_gone", f"server {other} left {self.prefix}/**", {"server": other})
 
     def _event(self, event: str, message: str, detail: dict[str, Any] | None = None, robot: str | None = None) -> None:
         msg: dict[str, Any] = {"v": 1, "event": event, "message": message}
@@ -472,6 +523,7 @@ class Server:
             "learning": {"queued": w.queued(), "capacity": w.capacity, "dropped": w.dropped,
                          "processed": w.processed, "internal_errors": w.internal_errors, "last_error": w.last_error},
             "errors_unattributed": self.errors_unattributed,
+            "other_servers": sorted(self.other_servers),
             "recorder": self.recorder.stats(),
         }
 

@@ -226,6 +226,11 @@ class LearningWorker:
         slot.n += 1
         slot.counters.paired += 1
         slot.dirty = True
+        if res.restored:  # the model had gone non-finite: learn() put it back to its last good state
+            message = f"the model of {slot.robot} predicted a non-finite Δv: restored to its last good state"
+            log.warning(message)
+            self.recorder.record("event", slot.robot, {"v": 1, "event": "restored", "message": message,
+                                                       "detail": {"n": slot.n}}, time.time_ns())
         if self._recording:  # the arrays are fresh per sample: the recorder may keep them as they are
             self._learned.append((slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v, v_meas,
                                   res.label, res.error, res.learned))

@@ -159,21 +159,27 @@ def test_zero_v_des_gives_zero_delta(learner: str) -> None:
 
 def test_non_finite_learner_output_never_reaches_the_robot() -> None:
     """OTL-style exponential RLS with λ = 0.5 on non-exciting input overflows to NaN within ~1000
-    samples; the compensator must then command exactly v_des and count the event."""
+    samples: the compensator never commands anything but finite values, counts what it refused,
+    and learn() puts the model back to its last good state (tests/test_guard.py)."""
     s = CompensatorSettings.from_dict({**BASE_SETTINGS, "min_samples": 0})
     comp = Compensator(make("rls", s.n_in, 3, lam=0.5, forgetting="exponential", trace_max_factor=math.inf), s)
     v_des, a_des = np.array([0.2, 0.1, 0.5]), np.zeros(3)
+    restored = 0
     with np.errstate(all="ignore"):
         for i in range(3000):
             pred = comp.predict(v_des * (1 + 0.01 * math.sin(i)), a_des)
             assert np.all(np.isfinite(pred.v_cmd))
-            comp.learn(pred.state, pred.delta_v, plant(pred.v_cmd))
-        assert not np.all(np.isfinite(comp.learner.predict(comp.state_of(v_des, a_des) / 0.5)))
-        pred = comp.predict(v_des, a_des)
+            restored += comp.learn(pred.state, pred.delta_v, plant(pred.v_cmd)).restored
+        # a model that is bad right now: what predict does with it
+        bad = comp.learner.copy()
+        bad._W[:] = np.nan  # noqa: SLF001 - the learner's weights, poisoned on purpose
+        comp.learner = bad
         counted = comp.summary()["nonfinite_predictions"]
+        pred = comp.predict(v_des, a_des)
         assert comp.predict_lists(pred.state) == ([0.0, 0.0, 0.0], v_des.tolist(), False)
     assert np.array_equal(pred.v_cmd, v_des) and not pred.compensating
-    assert counted > 0 and comp.summary()["nonfinite_predictions"] == counted + 1
+    assert comp.summary()["nonfinite_predictions"] == counted + 2
+    assert restored > 0 and comp.summary()["restored_nonfinite"] == restored
 
 
 @pytest.mark.parametrize("learner", sorted(LEARNERS))

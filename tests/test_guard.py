@@ -140,3 +140,26 @@ def test_frozen_keeps_the_guard_as_it_is() -> None:
     pred = comp.predict(np.array([0.4, 0.4]))
     comp.learn(pred.state, pred.delta_v, 2.0 * pred.v_cmd)
     assert comp.guard.get_state() == before
+
+
+def test_a_model_gone_non_finite_is_restored_to_its_last_good_state() -> None:
+    """OTL-style exponential RLS with λ = 0.5 on barely exciting inputs overflows to NaN
+    (tests/test_compensator.py); learn() notices before the next update and puts it back."""
+    import math
+
+    s = CompensatorSettings(n_axes=3, use_acc=True, input_bounds=[0.5, 0.5, 1.0, 0.5, 0.5, 2.0], output_bounds=0.5,
+                            min_samples=0)
+    comp = Compensator(make("rls", 6, 3, lam=0.5, forgetting="exponential", trace_max_factor=math.inf), s)
+    v_des, a_des = np.array([0.2, 0.1, 0.5]), np.zeros(3)
+    restored = []
+    with np.errstate(all="ignore"):
+        for k in range(3000):
+            pred = comp.predict(v_des * (1 + 0.01 * math.sin(k)), a_des)
+            res = comp.learn(pred.state, pred.delta_v, 0.8 * pred.v_cmd + 0.05)
+            if res.restored:
+                restored.append(k)
+    assert restored, "the learner never went non-finite: the test would test nothing"
+    assert comp.summary()["restored_nonfinite"] == len(restored)
+    with np.errstate(all="ignore"):
+        clone = Compensator.from_state(msgpack.unpackb(msgpack.packb(comp.get_state())))
+    assert clone.get_state() == comp.get_state()  # the last good copy is part of the state

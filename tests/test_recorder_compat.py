@@ -11,7 +11,11 @@ from pathlib import Path
 
 from ffcomp.service import logtools, replay
 from ffcomp.service.recording.reader import LogSet
-from test_recorder_support import state_bytes
+from ffcomp.schemas import codec
+
+#: the compensator state's fields when pre_sdk.json was written
+STATE_KEYS = ("format_version", "settings", "frozen", "n_learned", "n_frozen_skipped", "err_ms", "err_count",
+              "learner", "residual", "guard", "clips")
 
 DATA = Path(__file__).parent / "data" / "recordings"
 OLD = DATA / "pre_sdk.mcap"
@@ -34,7 +38,10 @@ def test_old_log_replays_bit_exact():
     for rid, want in EXPECT["robots"].items():
         rb = res.robots[rid]
         assert rb.exact and rb.n == want["n"]
-        assert hashlib.sha256(state_bytes(rb.comp)).hexdigest() == want["state_sha256"], rid
+        # the state as it was when the file was written: fields added to the state since (the
+        # last-good copy, its counter) are bookkeeping, not the model the log rebuilds
+        state = {k: v for k, v in rb.comp.get_state().items() if k in STATE_KEYS}
+        assert hashlib.sha256(codec.encode(state)).hexdigest() == want["state_sha256"], rid
 
 
 def test_old_log_info_and_export(tmp_path, capsys):
