@@ -11,6 +11,7 @@ bit for bit as before and in time, and no reply may carry the code ``internal``.
 from __future__ import annotations
 
 import math
+import reprlib
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -73,10 +74,12 @@ def message(draw: Any, fields: tuple[str, ...]) -> dict[str, Any]:
 
 
 def _packed(obj: Any) -> bytes:
+    """msgpack of ``obj``; what msgpack cannot encode (ints beyond 64 bits, very deep nesting)
+    becomes an invalid msgpack byte and a bounded repr: still a hostile payload."""
     try:
         return msgpack.packb(obj, use_bin_type=True)
-    except (OverflowError, TypeError, ValueError):  # ints beyond 64 bits, very deep nesting
-        return b"\xc1" + repr(obj)[:200].encode()
+    except (OverflowError, TypeError, ValueError, RecursionError):
+        return b"\xc1" + reprlib.repr(obj).encode()
 
 
 _ROBOT_IDS = st.one_of(
