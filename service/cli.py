@@ -26,8 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
         "(robots 'tracked*'/'hector*' are tracked robots, every other id an SSL omni robot).",
     )
     p.add_argument("--fleet", metavar="FLEET.toml",
-                   help="fleet file: robot classes and id patterns (default: the shipped default fleet). "
-                   "A --config FILE ending in .toml is taken as the fleet file too.")
+                   help="fleet file: robot classes and id patterns (default: the shipped default fleet); "
+                   "--config is Zenoh's configuration only")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key-expression prefix (default: %(default)s)")
     p.add_argument("--server-id", help="id in the liveliness token <prefix>/server/<id> (default: host-pid)")
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
@@ -47,11 +47,6 @@ def serve_main(argv: list[str]) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     fleet_path = args.fleet
-    if args.zenoh_config and args.zenoh_config.endswith(".toml"):
-        if fleet_path:
-            print("ffcomp serve: give the fleet file once (--fleet or --config *.toml)", file=sys.stderr)
-            return 2
-        fleet_path, args.zenoh_config = args.zenoh_config, None
     from ffcomp.service.config import load_fleet  # after argument parsing: --help stays fast
 
     try:

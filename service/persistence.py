@@ -184,10 +184,6 @@ class Persistence:
             msg["detail"]["recovery"] = note
         self.recorder.record("event", slot.robot, msg, time.time_ns())
 
-    def robot_event(self, slot: Any, op: str) -> None:
-        """Worker thread, right after applying ``op``: n is the robot's sample index at that point."""
-        self.recorder.record("event", slot.robot, robot_event(op, slot.n), time.time_ns())
-
     # ------------------------------------------------------------------------ snapshots
     def snapshot(self, slot: Any) -> dict[str, Any]:
         """The server's SnapshotHook: write this robot's published model now (the server has just

@@ -191,6 +191,13 @@ class Server:
         finally:
             self.stop()
 
+    def __enter__(self) -> "Server":
+        """``with Server(...) as srv:`` starts it (if not started) and stops it on the way out."""
+        return self if self.session is not None else self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
     # ------------------------------------------------------------------ helpers
     def _robot(self, robot: str) -> RobotSlot:
         slot, created = self.fleet.get_or_create(robot)

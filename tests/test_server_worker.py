@@ -187,10 +187,10 @@ def test_server_records_every_message_sample_summary_and_event() -> None:
     port = free_port()
     fleet = parse_fleet(FLEET.read_text().replace("summary_interval = 0.5", "summary_interval = 0.05"))
     rec = ListRecorder()
-    server = Server(fleet, client_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"]), server_id="rec-test",
-                    recorder=rec)
-    server.start()
-    try:
+    # Server is a context manager: started on entry, stopped (learning finished, recorder closed) on exit
+    with Server(fleet, client_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"]), server_id="rec-test",
+                recorder=rec) as server:
+        assert server.session is not None
         with open_client(port) as s:
             _wait(lambda: list(s.liveliness().get("ffcomp/server/rec-test", timeout=1.0)) != [])
             for k in range(30):
@@ -203,8 +203,6 @@ def test_server_records_every_message_sample_summary_and_event() -> None:
             _wait(lambda: len(rec.of("sample", "conv-rec")) == 20)
             list(s.get("ffcomp/robot/conv-rec/admin/reset", timeout=5.0))
             _wait(lambda: len(rec.of("summary", "conv-rec")) >= 2)
-    finally:
-        server.stop()
     assert rec.closed
     assert len(rec.of("predict_request", "conv-rec")) == len(rec.of("predict_reply", "conv-rec")) == 30
     assert len(rec.of("observe", "conv-rec")) == 20
