@@ -2,7 +2,7 @@
 
 Each package owns its subcommands; they are imported only when called, so that
 `ffcomp info` never pays for numba or matplotlib and the packages keep importing one way
-(DESIGN.md §3, §7).
+(README, "Layout").
 """
 from __future__ import annotations
 

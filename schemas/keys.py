@@ -1,4 +1,4 @@
-"""Key expressions of the wire contract (docs/wire.md / DESIGN.md §4) and their builders.
+"""Key expressions of the wire contract (docs/wire.md) and their builders.
 
     <prefix>/robot/<id>/predict        queryable   PredictRequest -> PredictReply | ErrorReply
     <prefix>/robot/<id>/observe        subscriber  Observe

@@ -1,4 +1,4 @@
-"""The adaptive compensation feedforward controller (paper §3, sign fixed as in DESIGN.md §2).
+"""The adaptive compensation feedforward controller (paper §3; the sign of ε as in README, "The controller").
 
 State      s(t) = [v_des(t), a_des(t), extra(t)]              (a_des only if ``use_acc``)
 Prediction v_cmd(t) = v_des(t) + Δv,  Δv = π(s(t))            (zero before learning)

@@ -44,11 +44,6 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
-def learner_kind(controller: str) -> str:
-    """Registry name behind a controller label ("sogp_forget" → "sogp")."""
-    return VARIANTS[controller].learner if controller in VARIANTS else controller
-
-
 def controller_class(robot: str, controller: str, use_imu: bool = True) -> RobotClass:
     """The robot class a learning controller runs with: the robot's preset, its learner, and the
     variant's parameters if it is one. The tracked robot without IMU drops the preset's two extra

@@ -226,15 +226,6 @@ def turn_in_place(angle: float = 2 * math.pi, omega_max: float = 0.3, alpha: flo
     return Trajectory("turn_in_place", dt, np.zeros((n, 2)), heading, np.zeros((n, 2)), w)
 
 
-def figure_eight(size: float = 1.6, v_max: float = 2.0, acc: float = 3.0, a_lat: float = 2.5, laps: int = 2,
-                 dt: float = 0.01) -> Trajectory:
-    """A lemniscate (∞) ``size`` m across: curvature that changes sign, never a full stop."""
-    u = np.linspace(0.0, 2 * math.pi, 721)
-    a = size / 2
-    pts = np.column_stack([a * np.sin(u), a * np.sin(u) * np.cos(u)])
-    return from_path(pts, name="figure_eight", v_max=v_max, acc=acc, a_lat=a_lat, closed=True, laps=laps, dt=dt)
-
-
 def ssl_set() -> dict[str, Trajectory]:
     """The paper's three SSL trajectories (Fig. 4)."""
     return {"circle": circle(), "rectangle": rounded_rectangle(), "star": star()}

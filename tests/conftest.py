@@ -1,6 +1,6 @@
 """Shared test helpers: free ports, hermetic Zenoh configs, and a real `ffcomp serve` subprocess.
 
-Everything here keeps tests hermetic (TEAM.md): sessions only on tcp/127.0.0.1:<free port>,
+Everything here keeps tests hermetic: sessions only on tcp/127.0.0.1:<free port>,
 multicast and gossip scouting off, every wait bounded, processes ended by PID.
 
 Helpers (plain functions, import them with ``from conftest import ...`` or use the fixtures):

@@ -1,7 +1,7 @@
 """The compensator on a toy plant with a constant per-axis gain and offset error.
 
 Plant: v_real = G ⊙ v_cmd + b. With the label Δv⁺ = Δv_applied − k·ε, ε = v_meas − v_des, the
-per-sample error contracts by (1 − k·G) (DESIGN.md §2), so for k ∈ (0, 1] and G near 1 the error
+per-sample error contracts by (1 − k·G), so for k ∈ (0, 1] and G near 1 the error
 must shrink pass after pass and never grow.
 """
 from __future__ import annotations
