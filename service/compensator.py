@@ -40,6 +40,8 @@ from ffcomp.service.learners.base import check_positive_array
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
+SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_smoothing": 1.0, "guard_change_z": 0.0}
+"""settings added after state format 2, with the values that behave as the code did without them"""
 
 
 @dataclass(frozen=True)
@@ -70,9 +72,22 @@ class CompensatorSettings:
     """samples in the guard's exponentially weighted evidence window"""
     guard_z: float = 2.0
     """how many standard errors below its estimate the guard's gain is taken (0: the estimate)"""
+    guard_smoothing: float = 10.0
+    """samples: the guard scores the error and the prediction low-passed with this time constant, so a
+    Δv that changes faster than the robot can follow is not credited for it; 1 = no low-pass"""
+    guard_change_z: float = 3.0
+    """the guard drops its older evidence on an axis when the recent window's estimate differs from
+    the whole window's by this many standard errors (the robot changed, e.g. a wheel was repaired);
+    0 = never"""
     residual_lam: float = 0.0
     """forgetting factor λ of the fast linear residual stacked on the learner (memory ≈ 1/(1 − λ)
     samples); 0 = no residual"""
+
+    @classmethod
+    def from_recorded(cls, d: dict[str, Any]) -> "CompensatorSettings":
+        """Settings as a log or a saved state recorded them: a setting added since then takes the value
+        that behaves as the code did before it existed (so old logs rebuild and replay exactly)."""
+        return cls.from_dict({**SETTINGS_ADDED_LATER, **d})
 
     @property
     def n_in(self) -> int:
@@ -109,7 +124,7 @@ class CompensatorSettings:
         check_positive_array("input_bounds", self.input_bounds, (self.n_in,))
         check_positive_array("output_bounds", self.output_bounds, (self.n_axes,))
         check_positive_array("error_clip", self.error_clip, (self.n_axes,))
-        for name in ("guard_window", "guard_z", "residual_lam"):
+        for name in ("guard_window", "guard_z", "guard_smoothing", "guard_change_z", "residual_lam"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a finite number, got {v!r}")
@@ -117,6 +132,9 @@ class CompensatorSettings:
             raise ConfigError(f"guard_window must be >= {GUARD_WINDOW_MIN:g} samples (the guard needs more than two "
                               f"independent samples' worth of evidence) and guard_z >= 0, got "
                               f"{self.guard_window!r}, {self.guard_z!r}")
+        if self.guard_smoothing < 1 or self.guard_change_z < 0:
+            raise ConfigError(f"guard_smoothing must be >= 1 sample (1: none) and guard_change_z >= 0 (0: never), got "
+                              f"{self.guard_smoothing!r}, {self.guard_change_z!r}")
         if not 0.0 <= self.residual_lam < 1.0:
             raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
@@ -197,7 +215,7 @@ class Compensator:
         self._k = check_positive_array("k", s.k, (s.n_axes,))
         self._zeros = np.zeros(s.n_axes)
         self._stats = _Stats.fresh(s.n_axes)
-        self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z) if s.guard else None
+        self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_smoothing, s.guard_change_z) if s.guard else None
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
         self._good: tuple[Learner, Learner | None] | None = None
         """copies of learner and residual taken while they predicted finite values (never mutated:
@@ -437,7 +455,7 @@ class Compensator:
             settings = dict(state["settings"])
             if version == 1:  # before the guard and the residual: restored as it ran, without them
                 settings.update(guard=False, residual_lam=0.0)
-            comp = cls(from_state(state["learner"]), CompensatorSettings.from_dict(settings))
+            comp = cls(from_state(state["learner"]), CompensatorSettings.from_recorded(settings))
             comp.frozen = bool(state["frozen"])
             try:
                 err_ms = np.asarray(state["err_ms"], dtype=np.float64)

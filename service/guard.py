@@ -37,21 +37,36 @@ from ffcomp.service.errors import ConfigError, StateError
 
 CORRELATION = 10.0
 """consecutive samples counted as one independent sample in the standard error"""
+RECENT_FRACTION = 0.2
+"""the recent window's length as a fraction of the guard window"""
+SMOOTHING = 10.0
+"""default time constant (samples) of the low-pass on e0 and p before they are scored; 1 = none"""
+CHANGE_Z = 3.0
+"""default: standard errors of the difference between the recent and the whole window's g* that
+count as a change; 0 = never"""
 GUARD_WINDOW_MIN = 5.0 * CORRELATION
 """a shorter window never holds enough independent samples for the gain to open"""
 
 
 class HarmGuard:
-    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, correlation: float = CORRELATION) -> None:
+    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, smoothing: float = SMOOTHING,
+                 change_z: float = CHANGE_Z, correlation: float = CORRELATION) -> None:
         if not window >= 1.0 or not np.isfinite(window):
             raise ConfigError(f"guard_window must be a number of samples >= 1, got {window!r}")
         if not z >= 0.0 or not np.isfinite(z):
             raise ConfigError(f"guard_z must be >= 0, got {z!r}")
+        if not smoothing >= 1.0 or not np.isfinite(smoothing):
+            raise ConfigError(f"guard_smoothing must be a number of samples >= 1 (1: none), got {smoothing!r}")
+        if not change_z >= 0.0 or not np.isfinite(change_z):
+            raise ConfigError(f"guard_change_z must be >= 0 (0: never), got {change_z!r}")
         if not correlation >= 1.0 or not np.isfinite(correlation):
             raise ConfigError(f"guard correlation must be >= 1 sample, got {correlation!r}")
         self.n_axes = n_axes
         self.beta = 1.0 - 1.0 / float(window)
+        self.beta_recent = 1.0 - 1.0 / max(float(window) * RECENT_FRACTION, 2.0 * CORRELATION + 1.0)
         self.z = float(z)
+        self.smoothing = float(smoothing)
+        self.change_z = float(change_z)
         self.correlation = float(correlation)
         self.reset()
 
@@ -62,6 +77,12 @@ class HarmGuard:
         self.s_pp = np.zeros(n)
         self.weight = np.zeros(n)
         """Σ βᵏ over the samples seen, per axis (the window's effective size)"""
+        self.smooth = np.zeros((2, n))
+        """the low-passed e0 and p"""
+        self.recent = np.zeros((4, n))
+        """the same four sums (s_ee, s_ep, s_pp, weight) over the recent window"""
+        self.changes = np.zeros(n, dtype=np.int64)
+        """per axis: times the recent evidence disagreed with the window's and replaced it"""
         self.gain = np.zeros(n)
         self.gain_list: list[float] = [0.0] * n
         """the same gains as Python floats, for the predict hot path"""
@@ -69,24 +90,38 @@ class HarmGuard:
     def observe(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray) -> None:
         """One sample: counterfactual error e0, prediction p (both normalised), and on which axes
         the sample counts (an axis whose Δv would have been forced to zero tells nothing)."""
-        b = np.where(active, self.beta, 1.0)
         on = active.astype(np.float64)
+        if self.smoothing > 1.0:
+            self.smooth += on / self.smoothing * (np.array([e0, p]) - self.smooth)
+            e0, p = self.smooth
+        b = np.where(active, self.beta, 1.0)
         self.s_ee = b * self.s_ee + on * e0 * e0
         self.s_ep = b * self.s_ep + on * e0 * p
         self.s_pp = b * self.s_pp + on * p * p
         self.weight = b * self.weight + on
+        br = np.where(active, self.beta_recent, 1.0)
+        self.recent = br * self.recent + on * np.array([e0 * e0, e0 * p, p * p, np.ones_like(p)])
+        if self.change_z > 0.0:
+            self._detect_change()
         self._refresh()
 
+    def _detect_change(self) -> None:
+        """Where the recent window's g* differs from the whole window's by more than CHANGE_Z
+        standard errors, the robot (or the model) changed: the window keeps only the recent evidence,
+        so that evidence from before the change (e.g. a failed wheel, since repaired) no longer
+        vouches for a compensation that now harms."""
+        g_all, se_all, ok_all = _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
+        g_new, se_new, ok_new = _estimate(*self.recent, self.correlation)
+        changed = ok_all & ok_new & (np.abs(g_new - g_all) > self.change_z * np.hypot(se_all, se_new))
+        if changed.any():
+            self.changes += changed
+            self.s_ee, self.s_ep, self.s_pp, self.weight = (np.where(changed, r, a) for r, a in zip(
+                self.recent, (self.s_ee, self.s_ep, self.s_pp, self.weight)))
+
     def _refresh(self) -> None:
-        s_pp = np.maximum(self.s_pp, 1e-300)
-        g_star = -self.s_ep / s_pp
-        # residual variance of e0 + g*·p per sample, and the standard error of g* with every
-        # `correlation` samples counted as one; below two independent samples' worth, no evidence
-        resid = np.maximum(self.s_ee - self.s_ep * self.s_ep / s_pp, 0.0)
-        dof = self.weight - 2.0 * self.correlation
-        se = np.sqrt(resid / np.maximum(dof, 1.0) * self.correlation / s_pp)
+        g_star, se, ok = _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
         g = np.clip(np.minimum(g_star, 2.0 * (g_star - self.z * se)), 0.0, 1.0)
-        g[(self.s_pp <= 0.0) | (dof <= 0.0) | ~np.isfinite(g)] = 0.0
+        g[~ok | ~np.isfinite(g)] = 0.0
         self.gain = g
         self.gain_list = g.tolist()
 
@@ -98,11 +133,13 @@ class HarmGuard:
         rms_off = np.sqrt(self.s_ee / w)
         rms_full = np.sqrt(np.maximum(self.s_ee + 2 * self.s_ep + self.s_pp, 0.0) / w)
         return {"gain": self.gain_list, "rms_uncompensated": rms_off.tolist(),
-                "rms_full_model": rms_full.tolist(), "evidence": self.weight.tolist()}
+                "rms_full_model": rms_full.tolist(), "evidence": self.weight.tolist(),
+                "changes": self.changes.tolist()}
 
     def get_state(self) -> dict[str, Any]:
         return {"s_ee": self.s_ee.tolist(), "s_ep": self.s_ep.tolist(), "s_pp": self.s_pp.tolist(),
-                "weight": self.weight.tolist()}
+                "weight": self.weight.tolist(), "smooth": self.smooth.tolist(), "recent": self.recent.tolist(),
+                "changes": self.changes.tolist()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         try:
@@ -112,13 +149,39 @@ class HarmGuard:
         for k, a in arrays.items():
             if a.shape != (self.n_axes,) or not np.isfinite(a).all():
                 raise StateError(f"guard state {k} must be {self.n_axes} finite numbers, got {state[k]!r:.80}")
+        # the low-pass, the recent window and the change count came later: a state without them
+        # restores with them empty
+        extra: dict[str, np.ndarray] = {}
+        for k, shape in (("smooth", (2, self.n_axes)), ("recent", (4, self.n_axes)), ("changes", (self.n_axes,))):
+            try:
+                a = np.asarray(state.get(k, np.zeros(shape)), dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise StateError(f"cannot restore guard state {k}: {exc!r:.120}") from None
+            if a.shape != shape or not np.isfinite(a).all():
+                raise StateError(f"guard state {k} must be {shape} finite numbers, got {state[k]!r:.80}")
+            extra[k] = a
         self.s_ee, self.s_ep, self.s_pp, self.weight = (arrays[k] for k in ("s_ee", "s_ep", "s_pp", "weight"))
+        self.smooth, self.recent = extra["smooth"], extra["recent"]
+        self.changes = extra["changes"].astype(np.int64)
         self._refresh()
 
     def copy(self) -> "HarmGuard":
         out = HarmGuard.__new__(HarmGuard)
         out.__dict__.update(self.__dict__)
-        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain"):
+        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain", "recent", "changes", "smooth"):
             setattr(out, k, getattr(self, k).copy())
         out.gain_list = list(self.gain_list)
         return out
+
+
+def _estimate(s_ee: np.ndarray, s_ep: np.ndarray, s_pp: np.ndarray, weight: np.ndarray,
+              correlation: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(g*, its standard error, whether there is evidence) per axis, from one window's sums."""
+    s_pp_pos = np.maximum(s_pp, 1e-300)
+    g_star = -s_ep / s_pp_pos
+    # residual variance of e0 + g*·p per sample, and the standard error of g* with every
+    # `correlation` samples counted as one; below two independent samples' worth, no evidence
+    resid = np.maximum(s_ee - s_ep * s_ep / s_pp_pos, 0.0)
+    dof = weight - 2.0 * correlation
+    se = np.sqrt(resid / np.maximum(dof, 1.0) * correlation / s_pp_pos)
+    return g_star, se, (s_pp > 0.0) & (dof > 0.0)

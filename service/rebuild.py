@@ -117,7 +117,7 @@ class Rebuilder:
         if reshaping:
             raise ConfigError(f"cannot change {', '.join(reshaping)} in a replay: the recorded states have a fixed layout")
         settings.update(self.settings_override)
-        st = CompensatorSettings.from_dict(settings)
+        st = CompensatorSettings.from_recorded(settings)
         name = self.learner_override or config["learner"]
         if self.learner_override and self.learner_override != config["learner"]:
             params = dict(self.params_override)  # recorded params belong to another learner

@@ -163,3 +163,62 @@ def test_a_model_gone_non_finite_is_restored_to_its_last_good_state() -> None:
     with np.errstate(all="ignore"):
         clone = Compensator.from_state(msgpack.unpackb(msgpack.packb(comp.get_state())))
     assert clone.get_state() == comp.get_state()  # the last good copy is part of the state
+
+
+def _smooth_signal(rng: np.random.Generator, n: int, scale: float, corr: float = 0.98) -> np.ndarray:
+    """A slowly varying error, as along a path (AR(1), unit variance scaled)."""
+    x = np.zeros(n)
+    for i in range(1, n):
+        x[i] = corr * x[i - 1] + np.sqrt(1 - corr * corr) * rng.normal()
+    return scale * x
+
+
+def test_after_a_repair_the_guard_drops_the_evidence_of_the_failed_robot() -> None:
+    # the failed robot: a large error that the model predicts away; then the wheel is repaired: the
+    # error is gone but the model still predicts the old compensation, which now only harms
+    rng = np.random.default_rng(2)
+    d = _smooth_signal(rng, 3000, 0.5)
+    failed_e0, p = d[:2000], -d
+    repaired_e0 = rng.normal(0.0, 0.02, 1000)
+    gains = {}
+    for change_z in (0.0, 3.0):
+        g = HarmGuard(1, window=500, smoothing=1.0, change_z=change_z)
+        _feed(g, failed_e0[:, None], p[:2000, None])
+        assert g.gain[0] > 0.95
+        _feed(g, repaired_e0[:300, None], p[2000:2300, None])  # 3 s at 100 Hz
+        gains[change_z] = (float(g.gain[0]), int(g.changes[0]))
+    assert gains[3.0] == (0.0, gains[3.0][1]) and gains[3.0][1] >= 1, gains
+    assert gains[0.0][0] > 0.3 and gains[0.0][1] == 0, gains  # without the change test it trusts the old evidence
+
+
+def test_a_dv_that_changes_faster_than_the_robot_follows_is_credited_far_less() -> None:
+    # a healthy robot (nothing to compensate) whose motor follows the command with a lag, and a model
+    # whose Δv chatters: the robot only realises a lagged part of each Δv, so e0 = ε − Δv holds
+    # −(the part it did not realise), which looks like an error that Δv predicts away
+    rng = np.random.default_rng(3)
+    dv = rng.normal(0.0, 0.2, 3000)
+    realised = np.zeros_like(dv)
+    for i in range(1, len(dv)):
+        realised[i] = realised[i - 1] + 0.4 * (dv[i] - realised[i - 1])  # 25 ms motor lag at 100 Hz
+    eps = realised + rng.normal(0.0, 0.01, len(dv))
+    e0 = eps - dv
+    raw = HarmGuard(1, smoothing=1.0, change_z=0.0)
+    _feed(raw, e0[:, None], dv[:, None])
+    smoothed = HarmGuard(1)  # the default low-pass
+    _feed(smoothed, e0[:, None], dv[:, None])
+    assert raw.gain[0] > 0.3 and smoothed.gain[0] < 0.25 * raw.gain[0], (raw.gain, smoothed.gain)
+
+
+def test_old_states_and_logs_restore_with_the_guard_as_it_was() -> None:
+    from ffcomp.service.compensator import SETTINGS_ADDED_LATER
+    comp = _comp()
+    state = comp.get_state()
+    for k in SETTINGS_ADDED_LATER:
+        del state["settings"][k]
+    for k in ("smooth", "recent", "changes"):
+        del state["guard"][k]
+    old = Compensator.from_state(state)
+    assert old.settings.guard_smoothing == 1.0 and old.settings.guard_change_z == 0.0
+    assert CompensatorSettings().guard_smoothing > 1.0 and CompensatorSettings().guard_change_z > 0.0
+    with pytest.raises(ConfigError, match="guard_smoothing"):
+        CompensatorSettings(guard_smoothing=0.5)

@@ -10,12 +10,16 @@ import json
 from pathlib import Path
 
 from ffcomp.service import logtools, replay
+from ffcomp.service.compensator import SETTINGS_ADDED_LATER
 from ffcomp.service.recording.reader import LogSet
 from ffcomp.schemas import codec
 
 #: the compensator state's fields when pre_sdk.json was written
 STATE_KEYS = ("format_version", "settings", "frozen", "n_learned", "n_frozen_skipped", "err_ms", "err_count",
               "learner", "residual", "guard", "clips")
+
+#: the guard state's fields then
+GUARD_KEYS = ("s_ee", "s_ep", "s_pp", "weight")
 
 DATA = Path(__file__).parent / "data" / "recordings"
 OLD = DATA / "pre_sdk.mcap"
@@ -41,6 +45,10 @@ def test_old_log_replays_bit_exact():
         # the state as it was when the file was written: fields added to the state since (the
         # last-good copy, its counter) are bookkeeping, not the model the log rebuilds
         state = {k: v for k, v in rb.comp.get_state().items() if k in STATE_KEYS}
+        # settings added since rebuild with the values that behave as the code did then
+        assert {k: state["settings"].pop(k) for k in SETTINGS_ADDED_LATER} == SETTINGS_ADDED_LATER
+        if state["guard"] is not None:
+            state["guard"] = {k: state["guard"][k] for k in GUARD_KEYS}
         assert hashlib.sha256(codec.encode(state)).hexdigest() == want["state_sha256"], rid
 
 
