@@ -258,7 +258,8 @@ state_vec = vector(1, MAX_STATE)
 error_rms = vector(0, MAX_AXES)
 
 COUNTERS = obj({k: count for k in ("predicts", "observes", "paired", "unpaired", "dropped", "errors")})
-GUARD = nullable(obj({k: error_rms for k in ("gain", "rms_uncompensated", "rms_full_model", "evidence")}))
+GUARD = nullable(obj({k: error_rms for k in ("gain", "rms_uncompensated", "rms_full_model", "evidence")},
+                     {"changes": array_of(count, 0, MAX_AXES)}))
 CLIPS = obj({"error_clipped": array_of(count, 0, MAX_AXES), "label_clipped": array_of(count, 0, MAX_AXES),
              "prediction_clipped": nullable(array_of(count, 0, MAX_AXES))})
 

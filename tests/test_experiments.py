@@ -68,6 +68,11 @@ def test_all_quick_end_to_end(tmp_path):
     lw = drift["drift"]["wear_circle"]["lwpr"]
     assert len(lw["rmse_xy"]) == len(lw["rmse_w"]) == 4 and len(lw["rmse_xy_per_seed"]) == 1
     assert "wear_circle.lwpr" in drift["drift"]["targets"] and isinstance(drift["drift"]["targets"]["met"], bool)
+    # the diagnostics of the frozen pass (robot held when learning froze) and of the step's iteration
+    held = lw["frozen_if_held"]
+    assert held["rmse_xy"] > 0 and held["over_it3_w"] == pytest.approx(held["rmse_w"] / lw["rmse_w"][2])
+    step = drift["drift"]["floor"]["lwpr"]["step_floor"]
+    assert step["iteration"] == 3 and step["reaction_s"] == pytest.approx(0.11) and step["rmse_xy_at_best"] > 0
     for name in ("tracking", "malfunction", "ramp", "drift"):
         nh = json.loads((out / f"{name}.json").read_text())["no_harm"]
         assert nh["checked"] > 0 and nh["worst_ratio"] > 0 and isinstance(nh["met"], bool)
