@@ -40,7 +40,7 @@ from ffcomp.service.learners.base import check_positive_array
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
-SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_smoothing": 1.0, "guard_change_z": 0.0}
+SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0}
 """settings added after state format 2, with the values that behave as the code did without them"""
 
 
@@ -72,9 +72,10 @@ class CompensatorSettings:
     """samples in the guard's exponentially weighted evidence window"""
     guard_z: float = 2.0
     """how many standard errors below its estimate the guard's gain is taken (0: the estimate)"""
-    guard_smoothing: float = 10.0
-    """samples: the guard scores the error and the prediction low-passed with this time constant, so a
-    Δv that changes faster than the robot can follow is not credited for it; 1 = no low-pass"""
+    guard_response: float = 1.0
+    """samples: the robot's response time to a Δv as the guard models it (a first-order lag), so a Δv
+    that changes faster than the robot follows is credited only with what the robot realised of
+    it; 1 = the robot follows at once (the unit-gain loop)"""
     guard_change_z: float = 3.0
     """the guard drops its older evidence on an axis when the recent window's estimate differs from
     the whole window's by this many standard errors (the robot changed, e.g. a wheel was repaired);
@@ -124,7 +125,7 @@ class CompensatorSettings:
         check_positive_array("input_bounds", self.input_bounds, (self.n_in,))
         check_positive_array("output_bounds", self.output_bounds, (self.n_axes,))
         check_positive_array("error_clip", self.error_clip, (self.n_axes,))
-        for name in ("guard_window", "guard_z", "guard_smoothing", "guard_change_z", "residual_lam"):
+        for name in ("guard_window", "guard_z", "guard_response", "guard_change_z", "residual_lam"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a finite number, got {v!r}")
@@ -132,9 +133,9 @@ class CompensatorSettings:
             raise ConfigError(f"guard_window must be >= {GUARD_WINDOW_MIN:g} samples (the guard needs more than two "
                               f"independent samples' worth of evidence) and guard_z >= 0, got "
                               f"{self.guard_window!r}, {self.guard_z!r}")
-        if self.guard_smoothing < 1 or self.guard_change_z < 0:
-            raise ConfigError(f"guard_smoothing must be >= 1 sample (1: none) and guard_change_z >= 0 (0: never), got "
-                              f"{self.guard_smoothing!r}, {self.guard_change_z!r}")
+        if self.guard_response < 1 or self.guard_change_z < 0:
+            raise ConfigError(f"guard_response must be >= 1 sample (1: at once) and guard_change_z >= 0 (0: never), got "
+                              f"{self.guard_response!r}, {self.guard_change_z!r}")
         if not 0.0 <= self.residual_lam < 1.0:
             raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
@@ -215,7 +216,7 @@ class Compensator:
         self._k = check_positive_array("k", s.k, (s.n_axes,))
         self._zeros = np.zeros(s.n_axes)
         self._stats = _Stats.fresh(s.n_axes)
-        self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_smoothing, s.guard_change_z) if s.guard else None
+        self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_response, s.guard_change_z) if s.guard else None
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
         self._good: tuple[Learner, Learner | None] | None = None
         """copies of learner and residual taken while they predicted finite values (never mutated:
@@ -349,7 +350,7 @@ class Compensator:
             # uses: bounded by (error_clip + output bound) / output bound, so one wild measurement
             # cannot overflow the guard's sums
             e0 = (np.clip(err, -self._err_clip, self._err_clip) - dva) / self._out_bounds
-            self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving))
+            self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving), dva / self._out_bounds)
         return LearnResult(lab, err, learning, restored)
 
     def _restore_good(self) -> None:

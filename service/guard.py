@@ -39,8 +39,8 @@ CORRELATION = 10.0
 """consecutive samples counted as one independent sample in the standard error"""
 RECENT_FRACTION = 0.2
 """the recent window's length as a fraction of the guard window"""
-SMOOTHING = 10.0
-"""default time constant (samples) of the low-pass on e0 and p before they are scored; 1 = none"""
+RESPONSE = 1.0
+"""default time constant (samples) of the robot's response to a Δv, as the guard models it; 1 = at once"""
 CHANGE_Z = 3.0
 """default: standard errors of the difference between the recent and the whole window's g* that
 count as a change; 0 = never"""
@@ -49,25 +49,27 @@ GUARD_WINDOW_MIN = 5.0 * CORRELATION
 
 
 class HarmGuard:
-    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, smoothing: float = SMOOTHING,
+    def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, response: float = RESPONSE,
                  change_z: float = CHANGE_Z, correlation: float = CORRELATION) -> None:
         if not window >= 1.0 or not np.isfinite(window):
             raise ConfigError(f"guard_window must be a number of samples >= 1, got {window!r}")
         if not z >= 0.0 or not np.isfinite(z):
             raise ConfigError(f"guard_z must be >= 0, got {z!r}")
-        if not smoothing >= 1.0 or not np.isfinite(smoothing):
-            raise ConfigError(f"guard_smoothing must be a number of samples >= 1 (1: none), got {smoothing!r}")
+        if not response >= 1.0 or not np.isfinite(response):
+            raise ConfigError(f"guard_response must be a number of samples >= 1 (1: at once), got {response!r}")
         if not change_z >= 0.0 or not np.isfinite(change_z):
             raise ConfigError(f"guard_change_z must be >= 0 (0: never), got {change_z!r}")
         if not correlation >= 1.0 or not np.isfinite(correlation):
             raise ConfigError(f"guard correlation must be >= 1 sample, got {correlation!r}")
         self.n_axes = n_axes
         self.beta = 1.0 - 1.0 / float(window)
-        self.beta_recent = 1.0 - 1.0 / max(float(window) * RECENT_FRACTION, 2.0 * CORRELATION + 1.0)
         self.z = float(z)
-        self.smoothing = float(smoothing)
+        self.response = float(response)
         self.change_z = float(change_z)
+        # the low-pass makes consecutive scored samples alike for longer (an EMA of time constant s
+        # spreads a sample over about 2s), so fewer of them are independent
         self.correlation = float(correlation)
+        self.beta_recent = 1.0 - 1.0 / max(float(window) * RECENT_FRACTION, 2.0 * self.correlation + 1.0)
         self.reset()
 
     def reset(self) -> None:
@@ -77,8 +79,8 @@ class HarmGuard:
         self.s_pp = np.zeros(n)
         self.weight = np.zeros(n)
         """Σ βᵏ over the samples seen, per axis (the window's effective size)"""
-        self.smooth = np.zeros((2, n))
-        """the low-passed e0 and p"""
+        self.realised = np.zeros((2, n))
+        """Δv_applied and the prediction p as the robot would have realised them (first-order lag)"""
         self.recent = np.zeros((4, n))
         """the same four sums (s_ee, s_ep, s_pp, weight) over the recent window"""
         self.changes = np.zeros(n, dtype=np.int64)
@@ -87,13 +89,17 @@ class HarmGuard:
         self.gain_list: list[float] = [0.0] * n
         """the same gains as Python floats, for the predict hot path"""
 
-    def observe(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray) -> None:
-        """One sample: counterfactual error e0, prediction p (both normalised), and on which axes
-        the sample counts (an axis whose Δv would have been forced to zero tells nothing)."""
+    def observe(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray, dva: np.ndarray | None = None) -> None:
+        """One sample: counterfactual error e0 = ε − Δv_applied, prediction p, the applied Δv (all
+        normalised), and on which axes the sample counts (an axis whose Δv would have been forced to
+        zero tells nothing). With a response time, the robot is taken to realise a Δv through a
+        first-order lag: e0 = ε − lag(Δv_applied), and the model is scored by lag(p), what applying
+        it would have changed."""
         on = active.astype(np.float64)
-        if self.smoothing > 1.0:
-            self.smooth += on / self.smoothing * (np.array([e0, p]) - self.smooth)
-            e0, p = self.smooth
+        if self.response > 1.0:
+            dva = np.zeros_like(e0) if dva is None else dva
+            self.realised += on / self.response * (np.array([dva, p]) - self.realised)
+            e0, p = e0 + dva - self.realised[0], self.realised[1].copy()
         b = np.where(active, self.beta, 1.0)
         self.s_ee = b * self.s_ee + on * e0 * e0
         self.s_ep = b * self.s_ep + on * e0 * p
@@ -138,7 +144,7 @@ class HarmGuard:
 
     def get_state(self) -> dict[str, Any]:
         return {"s_ee": self.s_ee.tolist(), "s_ep": self.s_ep.tolist(), "s_pp": self.s_pp.tolist(),
-                "weight": self.weight.tolist(), "smooth": self.smooth.tolist(), "recent": self.recent.tolist(),
+                "weight": self.weight.tolist(), "realised": self.realised.tolist(), "recent": self.recent.tolist(),
                 "changes": self.changes.tolist()}
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -149,10 +155,10 @@ class HarmGuard:
         for k, a in arrays.items():
             if a.shape != (self.n_axes,) or not np.isfinite(a).all():
                 raise StateError(f"guard state {k} must be {self.n_axes} finite numbers, got {state[k]!r:.80}")
-        # the low-pass, the recent window and the change count came later: a state without them
+        # the realised Δv, the recent window and the change count came later: a state without them
         # restores with them empty
         extra: dict[str, np.ndarray] = {}
-        for k, shape in (("smooth", (2, self.n_axes)), ("recent", (4, self.n_axes)), ("changes", (self.n_axes,))):
+        for k, shape in (("realised", (2, self.n_axes)), ("recent", (4, self.n_axes)), ("changes", (self.n_axes,))):
             try:
                 a = np.asarray(state.get(k, np.zeros(shape)), dtype=np.float64)
             except (TypeError, ValueError) as exc:
@@ -161,14 +167,14 @@ class HarmGuard:
                 raise StateError(f"guard state {k} must be {shape} finite numbers, got {state[k]!r:.80}")
             extra[k] = a
         self.s_ee, self.s_ep, self.s_pp, self.weight = (arrays[k] for k in ("s_ee", "s_ep", "s_pp", "weight"))
-        self.smooth, self.recent = extra["smooth"], extra["recent"]
+        self.realised, self.recent = extra["realised"], extra["recent"]
         self.changes = extra["changes"].astype(np.int64)
         self._refresh()
 
     def copy(self) -> "HarmGuard":
         out = HarmGuard.__new__(HarmGuard)
         out.__dict__.update(self.__dict__)
-        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain", "recent", "changes", "smooth"):
+        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain", "recent", "changes", "realised"):
             setattr(out, k, getattr(self, k).copy())
         out.gain_list = list(self.gain_list)
         return out

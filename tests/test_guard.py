@@ -182,7 +182,7 @@ def test_after_a_repair_the_guard_drops_the_evidence_of_the_failed_robot() -> No
     repaired_e0 = rng.normal(0.0, 0.02, 1000)
     gains = {}
     for change_z in (0.0, 3.0):
-        g = HarmGuard(1, window=500, smoothing=1.0, change_z=change_z)
+        g = HarmGuard(1, window=500, response=1.0, change_z=change_z)
         _feed(g, failed_e0[:, None], p[:2000, None])
         assert g.gain[0] > 0.95
         _feed(g, repaired_e0[:300, None], p[2000:2300, None])  # 3 s at 100 Hz
@@ -191,7 +191,7 @@ def test_after_a_repair_the_guard_drops_the_evidence_of_the_failed_robot() -> No
     assert gains[0.0][0] > 0.3 and gains[0.0][1] == 0, gains  # without the change test it trusts the old evidence
 
 
-def test_a_dv_that_changes_faster_than_the_robot_follows_is_credited_far_less() -> None:
+def test_a_dv_that_changes_faster_than_the_robot_follows_is_not_credited_when_its_response_is_modelled() -> None:
     # a healthy robot (nothing to compensate) whose motor follows the command with a lag, and a model
     # whose Δv chatters: the robot only realises a lagged part of each Δv, so e0 = ε − Δv holds
     # −(the part it did not realise), which looks like an error that Δv predicts away
@@ -202,11 +202,12 @@ def test_a_dv_that_changes_faster_than_the_robot_follows_is_credited_far_less() 
         realised[i] = realised[i - 1] + 0.4 * (dv[i] - realised[i - 1])  # 25 ms motor lag at 100 Hz
     eps = realised + rng.normal(0.0, 0.01, len(dv))
     e0 = eps - dv
-    raw = HarmGuard(1, smoothing=1.0, change_z=0.0)
+    raw = HarmGuard(1, response=1.0, change_z=0.0)
     _feed(raw, e0[:, None], dv[:, None])
-    smoothed = HarmGuard(1)  # the default low-pass
-    _feed(smoothed, e0[:, None], dv[:, None])
-    assert raw.gain[0] > 0.3 and smoothed.gain[0] < 0.25 * raw.gain[0], (raw.gain, smoothed.gain)
+    lagged = HarmGuard(1, response=2.5, change_z=0.0)  # the robot's response modelled
+    for a, b in zip(e0, dv):
+        lagged.observe(np.array([a]), np.array([b]), np.ones(1, dtype=bool), np.array([b]))
+    assert raw.gain[0] > 0.3 and lagged.gain[0] == 0.0, (raw.gain, lagged.gain)
 
 
 def test_old_states_and_logs_restore_with_the_guard_as_it_was() -> None:
@@ -215,10 +216,10 @@ def test_old_states_and_logs_restore_with_the_guard_as_it_was() -> None:
     state = comp.get_state()
     for k in SETTINGS_ADDED_LATER:
         del state["settings"][k]
-    for k in ("smooth", "recent", "changes"):
+    for k in ("realised", "recent", "changes"):
         del state["guard"][k]
     old = Compensator.from_state(state)
-    assert old.settings.guard_smoothing == 1.0 and old.settings.guard_change_z == 0.0
-    assert CompensatorSettings().guard_smoothing > 1.0 and CompensatorSettings().guard_change_z > 0.0
-    with pytest.raises(ConfigError, match="guard_smoothing"):
-        CompensatorSettings(guard_smoothing=0.5)
+    assert old.settings.guard_response == 1.0 and old.settings.guard_change_z == 0.0
+    assert CompensatorSettings().guard_change_z > 0.0
+    with pytest.raises(ConfigError, match="guard_response"):
+        CompensatorSettings(guard_response=0.5)
