@@ -727,33 +727,66 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
 
 RECORDING_TARGET = 0.10  # issue 5: recording may cost at most 10 % more server CPU at the SSL rate
 RECORDING_VARIANTS: dict[str, Sequence[str]] = {"no_record": ["--no-record"], "record": []}
+LIVEVIEW_TARGET = 0.10  # issue 15: the live view with one client may cost at most 10 % more server CPU
 
 
-def recording_overhead(servers: dict[str, Service], seconds: float, segments: int) -> dict[str, Any]:
-    """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
-    fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS).
+def liveview_variants() -> dict[str, Sequence[str]]:
+    """The same server without and with ``--foxglove`` (on a free port); both record (the default)."""
+    return {"no_view": [], "view": ["--foxglove", str(free_port())]}
+
+
+def overhead(ab: dict[str, Any], base: str, variant: str, target: float,
+             suffixes: Sequence[str] = ("", "_batch")) -> None:
+    """Adds to ``ab`` (from :func:`ab_fleet`) what ``variant`` costs over ``base``, per mode suffix.
 
     Two estimates of the same ratio: the median over segment pairs (each pair: the two variants
     back to back, ABBA) of the pair's ratio, which a slow spell of the shared machine (+-15 % on
     single segments) does not move, and the ratio of the totals, which counts every segment's cost
     (a rare burst too). The target is met only if both are within it."""
-    ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
-    ab["target_max_fraction"] = RECORDING_TARGET
-    for suffix in ("", "_batch"):
-        base = ab["no_record" + suffix]["server_cpu_us_per_msg"]
-        rec = ab["record" + suffix]["server_cpu_us_per_msg"]
-        pairs = zip(ab["record" + suffix]["segments_cpu_us_per_msg"], ab["no_record" + suffix]["segments_cpu_us_per_msg"])
-        per_pair = [r / b - 1.0 for r, b in pairs if b > 0]
+    ab["target_max_fraction"] = target
+    for suffix in suffixes:
+        b = ab[base + suffix]["server_cpu_us_per_msg"]
+        v = ab[variant + suffix]["server_cpu_us_per_msg"]
+        pairs = zip(ab[variant + suffix]["segments_cpu_us_per_msg"], ab[base + suffix]["segments_cpu_us_per_msg"])
+        per_pair = [x / y - 1.0 for x, y in pairs if y > 0]
         frac = round(float(np.median(per_pair)), 4) if per_pair else None
         ab["overhead_fraction" + suffix] = frac
         ab["overhead_fraction_quartiles" + suffix] = ([round(float(q), 4) for q in np.percentile(per_pair, [25, 75])]
                                                       if per_pair else None)
-        pooled = round(rec / base - 1.0, 4) if base > 0 else None
+        pooled = round(v / b - 1.0, 4) if b > 0 else None
         ab["overhead_fraction_pooled" + suffix] = pooled
-        ab["met" + suffix] = frac is not None and pooled is not None and max(frac, pooled) <= RECORDING_TARGET
+        ab["met" + suffix] = frac is not None and pooled is not None and max(frac, pooled) <= target
         ab["overhead_fraction_segments" + suffix] = [round(x, 4) for x in per_pair]
+        for p in ("rtt_us_p50", "rtt_us_p99"):  # the predicts' round trips, same segments
+            ab[f"{p}_ratio{suffix}"] = round(ab[variant + suffix][p] / ab[base + suffix][p], 3)
+
+
+def recording_overhead(servers: dict[str, Service], seconds: float, segments: int) -> dict[str, Any]:
+    """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
+    fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS)."""
+    ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
+    overhead(ab, "no_record", "record", RECORDING_TARGET)
+    for suffix in ("", "_batch"):
+        base = ab["no_record" + suffix]["server_cpu_us_per_msg"]
         writer = ab["record" + suffix]["writer_cpu_us_per_msg"]
         ab["writer_fraction" + suffix] = round(writer / base, 4) if writer is not None and base > 0 else None
+    return ab
+
+
+def liveview_overhead(servers: dict[str, Service], variants: dict[str, Sequence[str]], seconds: float,
+                      segments: int) -> dict[str, Any]:
+    """Server CPU per message and predict round trips at the SSL load (11 x 100 Hz) with
+    ``--foxglove`` and one Foxglove client subscribed to every channel, against the same server
+    without it; ``servers`` from start_variants(liveview_variants())."""
+    from ffcomp.bench.viewer import Viewer
+
+    viewer = Viewer(int(variants["view"][-1]))
+    try:
+        ab = ab_fleet(servers, variants, 11, 100, seconds, segments, modes=(False, True))
+        ab["viewer"] = viewer.counts()
+    finally:
+        viewer.close()
+    overhead(ab, "no_view", "view", LIVEVIEW_TARGET)
     return ab
 
 
@@ -772,10 +805,40 @@ def _fmt(x: Any) -> str:
     return str(x)
 
 
+def _print_overhead(ab: dict[str, Any], variant: str, base: str, title: str, part_key: str | None,
+                    part_label: str) -> None:
+    for suffix, label in (("", "one query per robot"), ("_batch", "batched")):
+        if "overhead_fraction" + suffix not in ab:
+            continue
+        q1, q3 = ab["overhead_fraction_quartiles" + suffix] or (math.nan, math.nan)
+        part = ab.get(part_key + suffix) if part_key else None
+        print(f"{title} at 11 x 100 Hz, {label}: median over {len(ab['overhead_fraction_segments' + suffix])}"
+              f" segment pairs {100 * ab['overhead_fraction' + suffix]:+.1f} % (quartiles {100 * q1:+.1f} / "
+              f"{100 * q3:+.1f} %); totals {ab[variant + suffix]['server_cpu_us_per_msg']:.0f} vs "
+              f"{ab[base + suffix]['server_cpu_us_per_msg']:.0f} us/msg = "
+              f"{100 * ab['overhead_fraction_pooled' + suffix]:+.1f} % (target <= "
+              f"{100 * ab['target_max_fraction']:.0f} % for both: {'met' if ab['met' + suffix] else 'MISSED'}); "
+              f"predict p50/p99 {ab['rtt_us_p50_ratio' + suffix]:.2f}x/{ab['rtt_us_p99_ratio' + suffix]:.2f}x"
+              + (f"; {part_label} {100 * part:.1f} %" if part is not None else ""))
+
+
+def _print_ab_cases(res: dict[str, Any]) -> None:
+    ro = res.get("recording_overhead")
+    if ro:
+        _print_overhead(ro, "record", "no_record", "recording overhead", "writer_fraction", "the writer thread alone")
+    lv = res.get("liveview_overhead")
+    if lv:
+        _print_overhead(lv, "view", "no_view", "live view overhead (one Foxglove client)", None, "")
+        print(f"  the viewer received {lv['viewer']['messages']} messages on {lv['viewer']['channels']} channels")
+
+
 def print_report(res: dict[str, Any]) -> None:
     m = res["machine"]
     print(f"\nmachine: {m.get('cpu_model', '?')} x{m.get('cpus')}, load {m.get('loadavg')}, "
           f"PSI {(m.get('pressure_cpu') or ['?'])[0]} (shared machine: timings are noisy)")
+    if res.get("only"):
+        _print_ab_cases(res)
+        return
     print(f"deadline {DEADLINE * 1e3:g} ms (later = timeout), wait window {WINDOW * 1e3:g} ms")
     c = res["settings"].get("contended")
     print(f"contended: a busy loop on CPU {c['service_cpus']} beside the echo and the server, clients on "
@@ -832,18 +895,7 @@ def print_report(res: dict[str, Any]) -> None:
         print(f"  server's own handler times (recent window): predict mean/p50/p99 "
               f"{ph['mean']}/{ph['p50']}/{ph['p99']} us,"
               f" observe {oh['mean']}/{oh['p50']}/{oh['p99']} us; server CPU {ssl['server_cpu_us_per_msg']:.0f} us/msg")
-    ro = res.get("recording_overhead")
-    if ro:
-        for suffix, label in (("", "one query per robot"), ("_batch", "batched")):
-            q1, q3 = ro["overhead_fraction_quartiles" + suffix] or (math.nan, math.nan)
-            writer = ro["writer_fraction" + suffix]
-            print(f"recording overhead at 11 x 100 Hz, {label}: median over {len(ro['overhead_fraction_segments' + suffix])}"
-                  f" segment pairs {100 * ro['overhead_fraction' + suffix]:+.1f} % (quartiles {100 * q1:+.1f} / "
-                  f"{100 * q3:+.1f} %); totals {ro['record' + suffix]['server_cpu_us_per_msg']:.0f} vs "
-                  f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg = "
-                  f"{100 * ro['overhead_fraction_pooled' + suffix]:+.1f} % (target <= "
-                  f"{100 * ro['target_max_fraction']:.0f} % for both: {'met' if ro['met' + suffix] else 'MISSED'})"
-                  + (f"; the writer thread alone {100 * writer:.1f} %" if writer is not None else ""))
+    _print_ab_cases(res)
     for key, label in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per robot")):
         best = res.get(key)
         if best:
@@ -855,12 +907,13 @@ def print_report(res: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------- main
-def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, contended: bool = False) -> dict[str, Any]:
+def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, contended: bool = False,
+        only: str | None = None) -> dict[str, Any]:
     global CONTENTION
     if contended:
         CONTENTION = Contention()
     try:
-        res = _run(quick, server_args, progress)
+        res = _run_only(only, quick) if only else _run(quick, server_args, progress)
         if CONTENTION is not None:
             res["settings"]["contended"] = CONTENTION.describe()
         return res
@@ -868,6 +921,35 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, con
         if CONTENTION is not None:
             CONTENTION.stop()
             CONTENTION = None
+
+
+ONLY = ("recording", "liveview")
+
+
+def _run_only(case: str, quick: bool) -> dict[str, Any]:
+    """One of the A/B cases alone (``--only``), with the segments of a full run."""
+    res: dict[str, Any] = {"bench": "service", "version": 1, "quick": quick, "only": case, "machine": machine_note(),
+                           "settings": {"deadline_ms": DEADLINE * 1e3, "window_ms": WINDOW * 1e3, "tau_s": TAU,
+                                        "learner": "lwpr", "min_samples": MIN_SAMPLES, "contended": None}}
+    with tempfile.TemporaryDirectory(prefix="ffcomp-bench-") as tmp:
+        fleet_file = write_fleet_file(Path(tmp))
+        if case == "recording":
+            servers = start_variants(fleet_file, RECORDING_VARIANTS)
+            try:
+                res["recording_overhead"] = recording_overhead(servers, *((1.0, 1) if quick else (72.0, 24)))
+            finally:
+                for srv in servers.values():
+                    srv.stop()
+        else:
+            variants = liveview_variants()
+            servers = start_variants(fleet_file, variants)
+            try:
+                res["liveview_overhead"] = liveview_overhead(servers, variants, *((1.0, 1) if quick else (48.0, 16)))
+            finally:
+                for srv in servers.values():
+                    srv.stop()
+    res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
+    return res
 
 
 def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, Any]:
@@ -889,6 +971,8 @@ def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, A
         srv = start_server(fleet_file, server_args)
         # started now so that their start-up overlaps the measurements above; idle until then
         ab_servers = start_variants(fleet_file, RECORDING_VARIANTS)
+        lv_variants = liveview_variants()
+        lv_servers = start_variants(fleet_file, lv_variants)
         clients: list[Any] = []
         try:
             say("starting the echo and the server")
@@ -947,10 +1031,14 @@ def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, A
             rec_seconds, rec_segments = (1.0, 1) if quick else (72.0, 24)  # 24 pairs of 3 s per mode
             say(f"recording overhead: 11 x 100 Hz, recording on vs --no-record, {rec_segments} alternating segments")
             res["recording_overhead"] = recording_overhead(ab_servers, rec_seconds, rec_segments)
+            lv_seconds, lv_segments = (1.0, 1) if quick else (48.0, 16)
+            say(f"live view overhead: 11 x 100 Hz, --foxglove with a Foxglove client vs without, {lv_segments} "
+                "alternating segments")
+            res["liveview_overhead"] = liveview_overhead(lv_servers, lv_variants, lv_seconds, lv_segments)
         finally:
             for c in clients:
                 c.close()
-            for service in (echo, srv, *ab_servers.values()):
+            for service in (echo, srv, *ab_servers.values(), *lv_servers.values()):
                 service.stop()
     res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
     res["ssl_vs_echo"] = {mode: ssl_vs_echo(res[server_case], res[echo_case]) for mode, server_case, echo_case in
@@ -976,8 +1064,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="extra argument for `ffcomp serve` (repeatable; e.g. --server-arg=--record ...)")
     p.add_argument("--contended", action="store_true",
                    help="a busy-loop process pinned to the CPU of the echo and the server (see Contention)")
+    p.add_argument("--only", choices=ONLY, help="run only this A/B case: recording on/off, or the live view "
+                   "(--foxglove with one client) on/off")
     args = p.parse_args(argv)
-    res = run(args.quick, args.server_arg, contended=args.contended)
+    res = run(args.quick, args.server_arg, contended=args.contended, only=args.only)
     print_report(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")

@@ -23,7 +23,7 @@ def _finite(x) -> bool:
 def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
     out_file = tmp_path / "service.json"
     proc = subprocess.run([sys.executable, "-m", "ffcomp", "bench", "service", "--quick", "--json", str(out_file)],
-                          capture_output=True, text=True, cwd=str(REPO), timeout=240)
+                          capture_output=True, text=True, cwd=str(REPO), timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "single robot" in proc.stdout and "highest load held" in proc.stdout
     res = json.loads(out_file.read_text())
@@ -85,5 +85,14 @@ def test_quick_bench_writes_a_sane_report(tmp_path: Path) -> None:
         # the writer thread's own CPU comes from the recording server's stats; --no-record has none
         assert ro["record" + suffix]["writer_cpu_us_per_msg"] > 0 and ro["no_record" + suffix]["writer_cpu_us_per_msg"] is None
         assert 0 < ro["writer_fraction" + suffix] < 1
+    lv = res["liveview_overhead"]  # the same server with and without --foxglove, a Foxglove client connected
+    assert lv["variants"]["no_view"] == [] and lv["variants"]["view"][0] == "--foxglove"
+    for name in ("view", "no_view", "view_batch", "no_view_batch"):
+        assert _finite(lv[name]["server_cpu_us_per_msg"]) and lv[name]["server_cpu_us_per_msg"] > 0
+    for suffix in ("", "_batch"):
+        assert _finite(lv["overhead_fraction" + suffix]) and isinstance(lv["met" + suffix], bool)
+        assert _finite(lv["rtt_us_p99_ratio" + suffix]) and lv["rtt_us_p99_ratio" + suffix] > 0
+    assert lv["viewer"]["messages"] > 0 and lv["viewer"]["channels"] >= 2  # /server/events and /live/<robot>
+    assert "live view overhead" in proc.stdout
     m = res["machine"]
     assert m["cpus"] >= 1 and len(m["loadavg"]) == 3
