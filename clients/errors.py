@@ -5,16 +5,18 @@ observe) never do: they fall back and count instead.
 """
 from __future__ import annotations
 
+from ffcomp.schemas.errors import FfcompError
 
-class ClientConfigError(ValueError):
+
+class ClientConfigError(FfcompError, ValueError):
     """Bad client configuration: robot id, prefix, timeout, Zenoh config."""
 
 
-class ServerUnavailable(ConnectionError):
+class ServerUnavailable(FfcompError, ConnectionError):
     """No server answered an admin request within its timeout."""
 
 
-class AdminError(RuntimeError):
+class AdminError(FfcompError, RuntimeError):
     """The server answered an admin request with an ErrorReply (``code``, ``message``)."""
 
     def __init__(self, code: str, message: str) -> None:

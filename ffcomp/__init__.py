@@ -6,7 +6,8 @@ learning core), ``ffcomp.clients`` (the client library and admin tools), ``ffcom
 
 ``from ffcomp import CompensationClient`` is the short form of
 ``from ffcomp.clients import CompensationClient``; it is resolved on first use, so importing
-``ffcomp`` (the CLI dispatcher does) does not load Zenoh.
+``ffcomp`` (the CLI dispatcher does) does not load Zenoh. ``ffcomp.FfcompError`` is the root of
+every error ffcomp raises on purpose (``ffcomp.schemas.errors``).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-_LAZY = {"CompensationClient": "ffcomp.clients"}
+_LAZY = {"CompensationClient": "ffcomp.clients", "FfcompError": "ffcomp.schemas.errors"}
 
 
 def __getattr__(name: str) -> Any:

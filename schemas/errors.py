@@ -17,7 +17,13 @@ ERROR_CODES: tuple[str, ...] = (
 )
 
 
-class MessageError(ValueError):
+class FfcompError(Exception):
+    """The root of every error ffcomp raises on purpose: the wire contract's, the service's (and its
+    recording's) and the client's. Here, at the bottom of the imports, so that every package can
+    derive from it; each subclass also subclasses the builtin its callers may already catch."""
+
+
+class MessageError(FfcompError, ValueError):
     """A message does not satisfy the wire contract.
 
     ``code`` is one of :data:`ERROR_CODES`; ``field`` is the offending field path (e.g.

@@ -13,10 +13,12 @@ import fcntl
 import os
 from pathlib import Path
 
+from ffcomp.schemas.errors import FfcompError
+
 LOCK_NAME = ".ffcomp.lock"
 
 
-class DirectoryInUse(OSError):
+class DirectoryInUse(FfcompError, OSError):
     """Another process holds the directory's lock; the message names the directory and its pid."""
 
 

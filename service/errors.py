@@ -1,9 +1,9 @@
 """Exceptions of the service package. Each also subclasses a builtin so callers can catch either."""
 from __future__ import annotations
 
+from ffcomp.schemas.errors import FfcompError
 
-class FfcompError(Exception):
-    """Base of every ffcomp service error."""
+__all__ = ["FfcompError", "ConfigError", "InputError", "StateError", "UnavailableError"]
 
 
 class ConfigError(FfcompError, ValueError):
@@ -16,3 +16,7 @@ class InputError(FfcompError, ValueError):
 
 class StateError(FfcompError, ValueError):
     """A saved state dict cannot be restored (wrong learner, format version or content)."""
+
+
+class UnavailableError(FfcompError, RuntimeError):
+    """An operation whose backing feature this server does not have (e.g. snapshots turned off)."""

@@ -21,6 +21,7 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from ffcomp.service.errors import ConfigError
 from ffcomp.service.recording.layout import log_files
 from ffcomp.service.recording.reader import FileReport, read_file
 
@@ -113,7 +114,7 @@ def export(src: str | Path, dst: str | Path) -> dict[str, Any]:
     """Write a JSON-encoded copy of ``src`` to ``dst``; returns counts (written, skipped)."""
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
-        raise ValueError("export would overwrite its input; choose another OUT file")
+        raise ConfigError("export would overwrite its input; choose another OUT file")
     rep = FileReport(str(src))
     written = skipped = 0
     channels: dict[str, int] = {}

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from ffcomp.service.compensator import Compensator
+from ffcomp.service.errors import ConfigError, UnavailableError
 from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.recording.records import config_event, robot_event
 from ffcomp.service.recording.writer import McapRecorder
@@ -76,11 +77,11 @@ class PersistenceOptions:
     def from_args(cls, args: argparse.Namespace) -> "PersistenceOptions":
         data = Path(args.data)
         if not args.flush_interval > 0:
-            raise ValueError(f"--flush-interval must be > 0, got {args.flush_interval}")
+            raise ConfigError(f"--flush-interval must be > 0, got {args.flush_interval}")
         if not args.rotate_mb > 0 or not args.rotate_minutes > 0:
-            raise ValueError("--rotate-mb and --rotate-minutes must be > 0")
+            raise ConfigError("--rotate-mb and --rotate-minutes must be > 0")
         if args.snapshot_interval < 0:
-            raise ValueError(f"--snapshot-interval must be >= 0, got {args.snapshot_interval}")
+            raise ConfigError(f"--snapshot-interval must be >= 0, got {args.snapshot_interval}")
         return cls(
             log_dir=None if args.no_record else Path(args.record) if args.record else data / "logs",
             snapshot_dir=None if args.no_snapshots else Path(args.snapshot_dir) if args.snapshot_dir else data / "snapshots",
@@ -189,7 +190,7 @@ class Persistence:
         """The server's SnapshotHook: write this robot's published model now (the server has just
         published it and records the "snapshot" event). OSError → the admin error reply."""
         if self.store is None:
-            raise RuntimeError("snapshots are disabled on this server (--no-snapshots)")
+            raise UnavailableError("snapshots are disabled on this server (--no-snapshots)")
         pub = slot.published
         try:
             path = self.store.write(slot.robot, pub.comp.get_state(), n=pub.n, taken_ns=pub.taken_ns,

@@ -27,7 +27,7 @@ from typing import Any, Callable
 from ffcomp.schemas import codec
 from ffcomp.schemas.keys import is_robot_id
 from ffcomp.service.compensator import Compensator
-from ffcomp.service.errors import StateError
+from ffcomp.service.errors import ConfigError, InputError, StateError
 
 MAGIC = b"FFCSNAP1"
 FORMAT = "ffcomp-snapshot"
@@ -64,7 +64,7 @@ class SnapshotStore:
 
     def path_for(self, robot: str) -> Path:
         if not is_robot_id(robot):
-            raise ValueError(f"robot id {robot!r} is not valid for a snapshot file name")
+            raise InputError(f"robot id {robot!r} is not valid for a snapshot file name")
         return self.directory / f"{robot}{SUFFIX}"
 
     # ---------------------------------------------------------------------------- write
@@ -198,7 +198,7 @@ class Periodic:
 
     def __init__(self, interval: float, fn: Callable[[], Any], name: str = "ffcomp-periodic") -> None:
         if not interval > 0:
-            raise ValueError(f"interval must be > 0 s, got {interval!r}")
+            raise ConfigError(f"interval must be > 0 s, got {interval!r}")
         self.interval = float(interval)
         self._fn = fn
         self._stop = threading.Event()

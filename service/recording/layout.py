@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Iterable
 
+from ffcomp.service.recording.errors import BadRecordError, LogNotFoundError
+
 BATCH_KINDS: tuple[str, ...] = ("predict_batch_request", "predict_batch_reply", "observe_batch")
 KINDS: tuple[str, ...] = ("predict_request", "predict_reply", "observe", "sample", "summary", "event", *BATCH_KINDS)
 RECORD_SHAPES: frozenset[tuple[str, bool]] = frozenset(
@@ -31,7 +33,7 @@ _ROBOT_TOPIC = re.compile(r"/robot/(?P<robot>[A-Za-z0-9_-]{1,64})/(?P<kind>[a-z_
 def topic_for(kind: str, robot: str | None) -> str:
     """The MCAP topic of one (robot, kind); robot None for server events and batch kinds only."""
     if (kind, robot is None) not in RECORD_SHAPES:
-        raise ValueError(bad_record(kind, robot))
+        raise BadRecordError(bad_record(kind, robot))
     if kind in BATCH_KINDS:
         return BATCH_TOPIC_HEAD + kind
     if robot is None:
@@ -76,5 +78,5 @@ def log_files(paths: Iterable[str | Path]) -> list[Path]:
         elif p.is_file():
             out.append(p)
         else:
-            raise FileNotFoundError(f"no such log file or directory: {p}")
+            raise LogNotFoundError(f"no such log file or directory: {p}")
     return out

@@ -15,13 +15,15 @@ from pathlib import Path
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
+from ffcomp.service.recording.errors import RecordingConfigError
+
 COMPRESSIONS: dict[str, MCAPCompression | None] = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4,
                                                    "none": None}
 
 
 def write_options(compression: str, level: int, chunk_size: int) -> MCAPWriteOptions:
     if compression not in COMPRESSIONS:
-        raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+        raise RecordingConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
     # compression_threads=0: compress on the writer thread, no extra threads on a busy server
     return MCAPWriteOptions(compression=COMPRESSIONS[compression], compression_level=level,
                             chunk_size=chunk_size, compression_threads=0)

@@ -23,6 +23,7 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from ffcomp.schemas import codec
+from ffcomp.service.recording.errors import LogFormatError
 from ffcomp.service.recording.layout import log_files, parse_topic
 
 # What a torn or corrupt tail raises inside the mcap package: McapErrors (EndOfFile,
@@ -126,7 +127,7 @@ def _decode(data: bytes, encoding: str) -> Any:
         return codec.unpack(data)
     if encoding == "json":
         return json.loads(data)
-    raise ValueError(f"unsupported message encoding {encoding!r}")
+    raise LogFormatError(f"unsupported message encoding {encoding!r}")
 
 
 def read_file(

@@ -28,6 +28,7 @@ from typing import Any, Callable
 
 from ffcomp import schemas
 from ffcomp.schemas import codec
+from ffcomp.service.recording.errors import BadRecordError, RecordingConfigError
 from ffcomp.service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
 from ffcomp.service.recording.mcapfile import McapFile, write_options
 from ffcomp.service.recording.records import sample_record_of
@@ -95,15 +96,15 @@ class McapRecorder:
         on_event: EventSink | None = None,
     ) -> None:
         if not flush_interval > 0:
-            raise ValueError(f"flush_interval must be > 0 s, got {flush_interval!r}")
+            raise RecordingConfigError(f"flush_interval must be > 0 s, got {flush_interval!r}")
         if queue_size < 1:
-            raise ValueError(f"queue_size must be >= 1, got {queue_size!r}")
+            raise RecordingConfigError(f"queue_size must be >= 1, got {queue_size!r}")
         if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1 byte, got {chunk_size!r}")
+            raise RecordingConfigError(f"chunk_size must be >= 1 byte, got {chunk_size!r}")
         if rotate_bytes < 1 or not rotate_seconds > 0:
-            raise ValueError(f"rotate_bytes and rotate_seconds must be > 0, got {rotate_bytes!r}, {rotate_seconds!r}")
+            raise RecordingConfigError(f"rotate_bytes and rotate_seconds must be > 0, got {rotate_bytes!r}, {rotate_seconds!r}")
         if not 1 <= zstd_level <= 22:
-            raise ValueError(f"zstd_level must be 1..22, got {zstd_level!r}")
+            raise RecordingConfigError(f"zstd_level must be 1..22, got {zstd_level!r}")
         self._options = write_options(compression, zstd_level if compression == "zstd" else 0, chunk_size)
         self.compression = compression
         self.directory = Path(directory)
@@ -191,7 +192,7 @@ class McapRecorder:
         of ``samples``, encoded by the writer thread. The tuples and arrays must not change
         afterwards (the learning worker's are fresh per sample)."""
         if type(log_time_ns) is not int:
-            raise TypeError(f"log_time_ns must be an int, got {type(log_time_ns).__name__}")
+            raise BadRecordError(f"log_time_ns must be an int, got {type(log_time_ns).__name__}")
         if not samples:
             return
         q = self._queue
@@ -202,7 +203,7 @@ class McapRecorder:
         entries = []
         for s in samples:  # every channel first: a bad robot id refuses the whole batch, queues none of it
             if type(s) is not tuple:
-                raise TypeError(f"a sample is a tuple, got {type(s).__name__}")
+                raise BadRecordError(f"a sample is a tuple, got {type(s).__name__}")
             ch = channels.get(("sample", s[0])) or self._channel("sample", s[0])
             entries.append((ch, s, log_time_ns))
         q.extend(entries)  # atomic: nothing gets in between
@@ -269,7 +270,7 @@ class McapRecorder:
     def _channel(self, kind: str, robot: str | None) -> _Channel:
         """The channel of (kind, robot), registered on first use; ValueError for a bad pair."""
         if (kind, robot is None) not in RECORD_SHAPES:
-            raise ValueError(bad_record(kind, robot))
+            raise BadRecordError(bad_record(kind, robot))
         with self._lock:
             ch = self._channels.get((kind, robot))
             if ch is None:
