@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
+    from ffcomp.service.recording.records import LearnedSample
     from ffcomp.service.robot import RobotSlot
 
 
@@ -25,9 +26,8 @@ class Recorder(Protocol):
         """record(kinds[0], robot, request, t) then record(kinds[1], robot, reply, t), in one call
         (fewer calls on the server's busy threads)."""
 
-    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
-        """A "sample" record per (robot, *values) of ``samples``, the values as
-        recording.records.sample_record_of takes them (the learning worker's, a batch per call)."""
+    def record_samples(self, samples: list[LearnedSample], log_time_ns: int) -> None:
+        """A "sample" record per LearnedSample of ``samples`` (the learning worker's, a batch per call)."""
 
     def position(self) -> dict[str, Any]:
         """{file, log_time_ns}: where the log is now (snapshots store it)."""
@@ -51,7 +51,7 @@ class NullRecorder:
                     log_time_ns: int) -> None:
         pass
 
-    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+    def record_samples(self, samples: list[LearnedSample], log_time_ns: int) -> None:
         pass
 
     def position(self) -> dict[str, Any]:

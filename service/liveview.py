@@ -20,6 +20,7 @@ from typing import Any
 import foxglove
 
 from ffcomp.service.hooks import Recorder
+from ffcomp.service.recording.records import LearnedSample
 
 DEFAULT_PORT = 8765
 RATE = 20.0  # Hz per robot at most
@@ -72,14 +73,13 @@ class LiveView:
             self._send(self._events, message, log_time_ns)
         self.inner.record(kind, robot, message, log_time_ns)
 
-    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+    def record_samples(self, samples: list[LearnedSample], log_time_ns: int) -> None:
         """Each robot's first sample of every 1/rate s goes to its channel, then all to ``inner``."""
         now = time.monotonic_ns()
         for s in samples:
-            robot = s[0]
-            if now >= self._next_ns.get(robot, 0):
-                self._next_ns[robot] = now + self._period_ns
-                self._sample(robot, s, log_time_ns)
+            if now >= self._next_ns.get(s.robot, 0):
+                self._next_ns[s.robot] = now + self._period_ns
+                self._sample(s, log_time_ns)
         self.inner.record_samples(samples, log_time_ns)
 
     def stats(self) -> dict[str, Any]:
@@ -93,17 +93,17 @@ class LiveView:
             self.inner.close()
 
     # ------------------------------------------------------------------------ the view
-    def _sample(self, robot: str, s: tuple, log_time_ns: int) -> None:
-        _robot, n, _t_cmd, t_meas, _seq, state, delta_v, v_meas, _label, error, _learned = s
+    def _sample(self, s: LearnedSample, log_time_ns: int) -> None:
+        robot = s.robot
         ch = self._channels.get(robot)
         if ch is None:
             ch = self._channels[robot] = foxglove.Channel(f"/live/{robot}", schema=SAMPLE_SCHEMA,
                                                           context=self._context)
         compensating, gain = self._model.get(robot, (None, None))
-        axes = len(v_meas)
-        self._send(ch, {"t": float(t_meas), "n": int(n), "v_des": _floats(state[:axes]), "v_meas": _floats(v_meas),
-                        "delta_v": _floats(delta_v), "error": _floats(error), "compensating": compensating,
-                        "guard_gain": gain}, log_time_ns)
+        axes = len(s.v_meas)
+        self._send(ch, {"t": float(s.t_meas), "n": int(s.n), "v_des": _floats(s.state[:axes]),
+                        "v_meas": _floats(s.v_meas), "delta_v": _floats(s.delta_v), "error": _floats(s.error),
+                        "compensating": compensating, "guard_gain": gain}, log_time_ns)
 
     def _send(self, ch: foxglove.Channel, message: dict[str, Any], log_time_ns: int) -> None:
         try:

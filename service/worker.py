@@ -3,8 +3,8 @@
 One thread owns every robot's working model and command history. Producers (the predict and
 observe handlers) append work items to ONE bounded FIFO shared by all robots:
 
-* ``Command`` items (pushed by predict: what was answered, to be remembered for pairing), and
-* ``Observe`` items (pushed by the observe subscriber).
+* ``CommandItem`` (pushed by predict: what was answered, to be remembered for pairing), and
+* ``ObserveItem`` (pushed by the observe subscriber).
 
 When the FIFO is full the producer drops the OLDEST item and counts it on that item's robot
 (stale work is the least useful; predict never waits). Control operations (reset, freeze,
@@ -21,17 +21,36 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
 from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.pairing import Command
+from ffcomp.service.recording.records import LearnedSample
 from ffcomp.service.robot import RobotSlot
 
 log = logging.getLogger("ffcomp.worker")
 
 BATCH = 256  # items per batch between control-op / publication checks
+
+
+class CommandItem(NamedTuple):
+    """Queued by predict: what was answered, to be remembered for pairing. ``delta_v`` may be the
+    Python floats the reply held (converted when the command is learned)."""
+
+    slot: RobotSlot
+    t: float
+    seq: int
+    state: np.ndarray
+    delta_v: tuple[float, ...] | np.ndarray
+
+
+class ObserveItem(NamedTuple):
+    """Queued by the observe subscriber: one robot's decoded measurement."""
+
+    slot: RobotSlot
+    obs: dict[str, Any]
 
 
 @dataclass
@@ -51,9 +70,9 @@ class LearningWorker:
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
         self._record_samples = self.recorder.record_samples  # the samples' values as they are, a batch per call
-        self._learned: list[tuple] = []  # this batch's samples, recorded when it ends
+        self._learned: list[LearnedSample] = []  # this batch's samples, recorded when it ends
         self._slots = slots
-        self._queue: deque[tuple[RobotSlot, Any]] = deque()
+        self._queue: deque[CommandItem | ObserveItem] = deque()
         self._control: deque[ControlOp] = deque()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -68,27 +87,27 @@ class LearningWorker:
 
     # ------------------------------------------------------------------ producers (any thread)
     def push_command(self, slot: RobotSlot, cmd: tuple) -> None:
-        """From predict: (t, seq, state, delta_v), a tuple (cheaper than building the Command here);
-        delta_v may be a list of floats (converted when the command is learned).
+        """From predict: ``cmd`` = (t, seq, state, delta_v), the fields of a CommandItem (cheaper than
+        building the pairing's Command here).
 
         No wake-up: a command needs no work until a measurement arrives."""
         q = self._queue
         if len(q) >= self.capacity:
             self._drop_oldest(by_predict=True)
-        q.append((slot, cmd))
+        q.append(CommandItem(slot, *cmd))
 
     def push_observe(self, slot: RobotSlot, obs: dict[str, Any]) -> None:
         q = self._queue
         if len(q) >= self.capacity:
             self._drop_oldest(by_predict=False)
-        q.append((slot, obs))
+        q.append(ObserveItem(slot, obs))
         self._wake.set()
 
     def _drop_oldest(self, *, by_predict: bool) -> None:
         # The count goes on the dropped item's robot, in a field that only this producer thread
         # writes (so no increment is lost between the predict and observe threads).
         try:
-            victim, _item = self._queue.popleft()
+            victim = self._queue.popleft().slot
         except IndexError:  # the worker emptied it meanwhile
             return
         if by_predict:
@@ -180,19 +199,21 @@ class LearningWorker:
         touched: set[RobotSlot] = set()
         for _ in range(BATCH):
             try:
-                slot, item = q.popleft()
+                item = q.popleft()
             except IndexError:
                 break
+            slot = item.slot
             try:
-                if type(item) is tuple:
-                    for cmd, obs in slot.pairer.command(*item):  # observes that came early, now paired
+                if type(item) is CommandItem:
+                    # observes that came early, now paired
+                    for cmd, obs in slot.pairer.command(item.t, item.seq, item.state, item.delta_v):
                         self._learn(slot, cmd, obs)
                         touched.add(slot)
                 else:
-                    cmd = slot.pairer.observe(item)
+                    cmd = slot.pairer.observe(item.obs)
                     slot.counters.unpaired = slot.pairer.unpaired
                     if cmd is not None:
-                        self._learn(slot, cmd, item)
+                        self._learn(slot, cmd, item.obs)
                         touched.add(slot)
                 if slot.pairer.events:
                     self._pairing_events(slot)
@@ -232,8 +253,8 @@ class LearningWorker:
             self.recorder.record("event", slot.robot, {"v": 1, "event": "restored", "message": message,
                                                        "detail": {"n": slot.n}}, time.time_ns())
         if self._recording:  # the arrays are fresh per sample: the recorder may keep them as they are
-            self._learned.append((slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v, v_meas,
-                                  res.label, res.error, res.learned))
+            self._learned.append(LearnedSample(slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v,
+                                               v_meas, res.label, res.error, res.learned))
 
     def _pairing_events(self, slot: RobotSlot) -> None:
         events, slot.pairer.events = slot.pairer.events, []

@@ -15,15 +15,16 @@ from conftest import free_port
 from ffcomp.service.liveview import LiveView, add_arguments
 from ffcomp.service.recording import McapRecorder
 from ffcomp.service.recording.reader import LogSet
+from ffcomp.service.recording.records import LearnedSample
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
-def _sample(robot: str, n: int) -> tuple:
+def _sample(robot: str, n: int) -> LearnedSample:
     state = np.array([0.5, 0.1 * n, -0.2, 0.0, 0.0, 0.0])
     v_meas = np.array([0.45, 0.1 * n, -0.25])
-    return (robot, n, 0.01 * n, 0.01 * n + 0.1, n, state, np.array([0.01, 0.0, -0.02]), v_meas,
-            np.zeros(3), v_meas - state[:3], True)
+    return LearnedSample(robot, n, 0.01 * n, 0.01 * n + 0.1, n, state, np.array([0.01, 0.0, -0.02]), v_meas,
+                         np.zeros(3), v_meas - state[:3], True)
 
 
 def _text(ws, op: str, timeout: float = 5.0) -> dict:

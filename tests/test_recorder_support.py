@@ -12,7 +12,7 @@ from ffcomp import schemas
 from ffcomp.schemas import codec
 from ffcomp.service.compensator import Compensator, CompensatorSettings
 from ffcomp.service.learners import make
-from ffcomp.service.recording.records import config_event, robot_event, sample_record
+from ffcomp.service.recording.records import LearnedSample, config_event, robot_event, sample_record
 
 SETTINGS = {"n_axes": 3, "use_acc": True, "min_samples": 20, "input_bounds": 2.0, "output_bounds": 0.5}
 
@@ -77,8 +77,8 @@ class LiveSim:
         res = r.comp.learn(pred.state, pred.delta_v, v_meas)
         r.n += 1
         if hasattr(self.rec, "record_samples"):  # as the server's learning worker records them
-            self.rec.record_samples([(robot, r.n, r.t, r.t + 0.1, r.seq, pred.state, pred.delta_v, v_meas, res.label,
-                                      res.error, res.learned)], time.time_ns())
+            self.rec.record_samples([LearnedSample(robot, r.n, r.t, r.t + 0.1, r.seq, pred.state, pred.delta_v, v_meas,
+                                                   res.label, res.error, res.learned)], time.time_ns())
             self.sent += 1
         else:
             self._record("sample", robot, sample_record(

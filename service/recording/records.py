@@ -4,9 +4,26 @@ Using these keeps what the server writes and what replay/recovery read in one pl
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
+
+
+class LearnedSample(NamedTuple):
+    """One sample as the learning worker hands it to the recorder (Recorder.record_samples): the
+    robot and the values of its "sample" record (see :func:`sample_record`)."""
+
+    robot: str
+    n: int
+    t_cmd: float
+    t_meas: float
+    seq: int
+    state: np.ndarray
+    delta_v: np.ndarray
+    v_meas: np.ndarray
+    label: np.ndarray
+    error: np.ndarray
+    learned: bool
 
 
 def _floats(v: Any) -> list[float]:
@@ -43,8 +60,8 @@ def sample_record(
 
 
 def sample_record_of(values: Sequence[Any]) -> dict[str, Any]:
-    """sample_record from the tuple (n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error,
-    learned): how the learning worker hands samples to the recorder (Recorder.record_samples)."""
+    """sample_record from the values (n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error,
+    learned): a LearnedSample without its robot."""
     n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned = values
     return sample_record(n, t_cmd=t_cmd, t_meas=t_meas, seq=seq, state=state, delta_v=delta_v, v_meas=v_meas,
                          label=label, error=error, learned=learned)

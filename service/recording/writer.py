@@ -24,14 +24,14 @@ import uuid
 from collections import deque
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from ffcomp import schemas
 from ffcomp.schemas import codec
 from ffcomp.service.recording.errors import BadRecordError, RecordingConfigError
 from ffcomp.service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
 from ffcomp.service.recording.mcapfile import McapFile, write_options
-from ffcomp.service.recording.records import sample_record_of
+from ffcomp.service.recording.records import LearnedSample, sample_record_of
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -54,6 +54,15 @@ class _Channel:
         self.id, self.kind, self.robot = cid, kind, robot
         self.topic = topic_for(kind, robot)
         self.metadata = {"kind": kind} if robot is None else {"kind": kind, "robot": robot}
+
+
+class _Entry(NamedTuple):
+    """One queued record: its channel, the message (wire bytes, a record dict, or a
+    LearnedSample the writer thread turns into its record) and its log time."""
+
+    channel: _Channel
+    message: bytes | dict[str, Any] | LearnedSample
+    log_time_ns: Any  # an int from the server; anything else is counted and skipped by the writer
 
 
 @lru_cache(maxsize=None)
@@ -122,7 +131,7 @@ class McapRecorder:
 
         # Producer side: deque.append/extend/popleft are atomic under the GIL; the length check
         # before them can overshoot queue_size by at most one call per producer thread.
-        self._queue: deque[tuple[_Channel, Any, Any]] = deque()  # (channel, message, log time)
+        self._queue: deque[_Entry] = deque()
         # Channels: registered by the first producer that records one (under the lock), then read lock-free.
         self._lock = threading.Lock()
         self._channels: dict[tuple[str, str | None], _Channel] = {}
@@ -170,7 +179,7 @@ class McapRecorder:
         if len(q) >= self.queue_size or self._closed:
             self._drop()
             return
-        q.append((ch, message, log_time_ns))
+        q.append(_Entry(ch, message, log_time_ns))
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -183,14 +192,15 @@ class McapRecorder:
         if len(q) + 1 >= self.queue_size or self._closed:
             self._drop(2)
             return
-        q.extend(((ch, request, log_time_ns), (ch2, reply, log_time_ns)))  # atomic: the pair stays whole
+        q.extend((_Entry(ch, request, log_time_ns), _Entry(ch2, reply, log_time_ns)))  # atomic: the pair stays whole
         if len(q) >= WAKE_AT:
             self._wake.set()
 
-    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+    def record_samples(self, samples: list[LearnedSample], log_time_ns: int) -> None:
         """record("sample", robot, sample_record_of(values), log_time_ns) for each (robot, *values)
-        of ``samples``, encoded by the writer thread. The tuples and arrays must not change
-        afterwards (the learning worker's are fresh per sample)."""
+        of ``samples`` (LearnedSamples, or plain tuples of the same fields), encoded by the writer
+        thread. The samples and their arrays must not change afterwards (the learning worker's are
+        fresh per sample)."""
         if type(log_time_ns) is not int:
             raise BadRecordError(f"log_time_ns must be an int, got {type(log_time_ns).__name__}")
         if not samples:
@@ -202,10 +212,10 @@ class McapRecorder:
         channels = self._channels
         entries = []
         for s in samples:  # every channel first: a bad robot id refuses the whole batch, queues none of it
-            if type(s) is not tuple:
+            if not isinstance(s, tuple):
                 raise BadRecordError(f"a sample is a tuple, got {type(s).__name__}")
             ch = channels.get(("sample", s[0])) or self._channel("sample", s[0])
-            entries.append((ch, s, log_time_ns))
+            entries.append(_Entry(ch, s, log_time_ns))
         q.extend(entries)  # atomic: nothing gets in between
         if len(q) >= WAKE_AT:
             self._wake.set()
@@ -341,7 +351,7 @@ class McapRecorder:
             ch, message, t = popleft()
             try:
                 if type(message) is not bytes:
-                    message = encode(sample_record_of(message[1:]) if type(message) is tuple else message)
+                    message = encode(sample_record_of(message[1:]) if isinstance(message, tuple) else message)
             except Exception as exc:  # a server bug: count it, go on
                 self._encode_error(f"cannot encode {ch.kind} for {ch.robot}: {exc}")
                 continue
