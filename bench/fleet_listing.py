@@ -8,13 +8,8 @@ session on the same loopback. Measured: the round trip of a full listing (and of
 where the server offers pages), the server thread's CPU time for it (``fleet_handler_cpu_ms``,
 time.thread_time in the handler's thread, read through the stats of a wrapped callback), and the
 round trip of predicts sent back to back from another thread while listings run: a listing that
-holds the GIL shows there as a stall.
-
-Measured on the shared 2-vCPU VM (1000 robots x 200 LWPR samples, 10 queries, issue #16):
-before (main 1563011, summary() per robot in the callback) a full listing took 488 ms median
-round trip (max 646 ms) and 391 ms of handler CPU; after (entries kept at publication, joined)
-0.96 ms median (max 38 ms) and 0.42 ms CPU, a page of 100 (`?offset=0;limit=100`) 0.69 ms and
-0.13 ms.
+holds the GIL shows there as a stall. Its figures before and after the cached listing are in
+docs/measurements.md.
 """
 from __future__ import annotations
 

@@ -8,22 +8,8 @@ own code paths are called directly (``_predict`` + ``_remember`` as the predict 
 ``steps`` predicts and observes per robot (the observe pairs with the command tau earlier);
 pass 2 sends the same messages again (no new robot). Reported: RSS after each pass and the
 tracemalloc lines that grew most in each pass (tracemalloc's own bookkeeping inflates RSS: take
-RSS figures from a --no-trace run).
-
-Measured on the shared 2-vCPU VM, 1000 robots x 150 steps per pass (issue #16), --no-trace:
-
-* before (main 1563011): RSS 191 MB -> 565 MB after pass 1 -> 611 MB after pass 2. tracemalloc: pass 1
-  is mostly LWPR's RF stores (lwpr.py reset/_grow: 300 MB: 16 slots x 3 outputs x 3.3 KB from the
-  start, kept at the doubled capacity in each robot's published copy too); pass 2 (no new robot)
-  is the command history filling: 150,000 more commands held, ~300 B each (the state ndarray
-  ~160 B, the Δv tuple of floats ~136 B, the stamp, deque slots).
-* after (2 initial RF slots, copies trimmed to the RFs in use + 1): 191 -> 328 -> 374 MB; the RF
-  stores 64 MB.
-
-What is left grows with the history and is bounded by it: robots x the class's ``history``
-(ssl_omni: 2048 commands, 20 s at 100 Hz) x ~300 B, i.e. ~600 KB per robot and ~600 MB for 1000
-robots once every history is full. Pairing by time needs only tau + tolerance of it (~11
-commands at 100 Hz); a fleet with many robots can set ``history`` lower per class.
+RSS figures from a --no-trace run). What it found, and the bound on what is left (the command
+history: robots x the class's ``history``), is in docs/measurements.md.
 """
 from __future__ import annotations
 

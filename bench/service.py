@@ -485,7 +485,7 @@ def _tick_per_robot(robots: list[SimRobot], t: float, tally: Tally, record: bool
         if record:
             tally.add(r)
     # observations after the replies: sent before them they compete with the predicts for the
-    # server's GIL (measured here: SSL p50 3.3 ms against 1.7-2.3 ms)
+    # server's GIL (docs/measurements.md)
     return sum(sim.observe_due() for sim in robots)
 
 

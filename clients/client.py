@@ -22,7 +22,7 @@ Control-loop guarantees
   Only construction and configuration errors raise (:class:`ClientConfigError`).
 * A reply that arrives after ``timeout`` is a timeout, even if Zenoh handed it over: the result never
   depends on how late the server was. ``predict`` returns after at most about ``timeout`` plus
-  Zenoh's timer slack (measured 0.2-1.8 ms for a 5 ms timeout).
+  Zenoh's timer slack.
 * Time stamps: ``t`` defaults to the client's clock (``time.monotonic`` unless another ``clock``
   is given) for predict *and* observe, so the server can pair a measurement with the command issued
   τ earlier by the sender's own stamps.
@@ -42,10 +42,9 @@ Control-loop guarantees
 Zenoh QoS (measured by bench service's ``qos`` section)
 -------------------------------------------------------------------------------------------
 * predict: one declared querier per robot, priority ``INTERACTIVE_HIGH``, ``express=False`` by
-  default. INTERACTIVE_HIGH alone removes the ~2 ms p99 batching tail (p99 0.47-1.3 ms,
-  like express); express gives the same single-robot latency but makes each ``get()`` a
-  synchronous write costing ~100 µs of the caller's CPU (interleaved run on this machine: 119 µs
-  against 17 µs per get; 16 robots pipelined: 4.2 ms per tick against 1.3 ms). ``express=True``
+  default. INTERACTIVE_HIGH alone removes the batching tail of p99, like express; express gives
+  the same single-robot latency but makes each ``get()`` a synchronous write that costs the
+  caller's CPU, most of all with many robots pipelined (docs/measurements.md). ``express=True``
   is available. The reply inherits the query's QoS. Congestion control ``DROP``: a congested link
   never blocks the control loop; a dropped query is a timeout, i.e. a fallback.
 * observe: one declared publisher per robot, priority ``DATA``, ``express=False`` by default (an
@@ -55,8 +54,7 @@ Zenoh QoS (measured by bench service's ``qos`` section)
 * Reply handlers are Zenoh's default FIFO channels: no Python thread per query.
 
 Loop order: predict first, observe after the command went out. An observation sent just before
-a predict competes with it for the server's CPU (bench service: SSL-load p50 3.3 ms against
-1.7-2.3 ms).
+a predict competes with it for the server's CPU (docs/measurements.md).
 
 Threading: one :class:`RobotClient` belongs to one control loop (its seq counter and a_des
 derivation are not locked). The :class:`CompensationClient` may be shared between threads.
@@ -77,7 +75,7 @@ from ffcomp.clients.errors import AdminError, ClientConfigError, ServerUnavailab
 from ffcomp.schemas import codec, keys, zconf
 from ffcomp.schemas.errors import MessageError
 
-DEFAULT_TIMEOUT = 0.005  # s: a few 1 kHz periods; the measured p99 round trip is 0.45-1.1 ms
+DEFAULT_TIMEOUT = 0.005  # s: a few 1 kHz periods, several times the round trip's p99 (bench service)
 DEFAULT_ACC_MAX_GAP = 0.5  # s: v_des older than this gives no acceleration estimate
 DEFAULT_ADMIN_TIMEOUT = 2.0  # s
 DEFAULT_BACKOFF_AFTER = 3  # consecutive timeouts before a robot pauses querying

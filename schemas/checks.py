@@ -262,7 +262,7 @@ GUARD = nullable(obj({k: error_rms for k in ("gain", "rms_uncompensated", "rms_f
 CLIPS = obj({"error_clipped": array_of(count, 0, MAX_AXES), "label_clipped": array_of(count, 0, MAX_AXES),
              "prediction_clipped": nullable(array_of(count, 0, MAX_AXES))})
 
-# The two messages of the hot path get hand-inlined checks (about 2x faster than the combinators);
+# The two messages of the hot path get hand-inlined checks (faster than the combinators);
 # the generic versions stay as their reference and the property test covers both.
 _PREDICT_REQUEST_FIELDS = frozenset(("v", "t", "seq", "v_des", "a_des", "extra"))
 _OBSERVE_FIELDS = frozenset(("v", "t", "v_meas", "seq", "fallbacks"))

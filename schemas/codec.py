@@ -398,5 +398,5 @@ __all__ = [
 # --------------------------------------------------------------------------- recorder (issue 5)
 def encoder() -> Any:
     """A reusable msgpack encoder (same bytes as :func:`encode`) for ONE thread: a Packer is not
-    thread-safe, and reusing it saves ~40 % per message (the MCAP recorder's writer thread)."""
+    thread-safe, and reusing it saves time per message (the MCAP recorder's writer thread)."""
     return msgpack.Packer(**_packer_opts).pack

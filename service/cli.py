@@ -134,8 +134,8 @@ def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, per
         persist.attach(server)  # restore models (snapshots + logs), hooks, periodic snapshots
         # Everything that exists once the server is up (modules, compiled kernels, restored models)
         # lives as long as the process: out of the cyclic collector's reach, a full collection no
-        # longer walks it. Measured at 11 x 100 Hz: two 26-35 ms stalls (timeouts) per 30 s before,
-        # none after.
+        # longer walks it (its full collections stalled predicts past the client's timeout at the
+        # SSL load; docs/measurements.md).
         server.run(stop, on_started=gc.freeze)
     except Exception as exc:  # e.g. the listen endpoint is taken
         log.error("server failed: %s: %s", type(exc).__name__, exc)

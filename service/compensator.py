@@ -245,7 +245,7 @@ class Compensator:
         """Predict from an already assembled (and checked) state vector."""
         s = self.settings
         v_des = state[: s.n_axes]
-        # any() on the list: ndarray.any() costs ~5 us of Python-level overhead on the hot path
+        # any() on the list: ndarray.any() has more Python-level overhead, on the hot path
         if not self.trained or (s.zero_if_v_des_zero and not any(v_des.tolist())):
             return Prediction(self._zeros.copy(), v_des.copy(), state, False)
         dv = self._model(state / self._in_bounds) * self._out_bounds
@@ -253,7 +253,7 @@ class Compensator:
             # A learner gone numerically bad must never reach the robot: fall back to v_des.
             self._stats.n_nonfinite += 1
             return Prediction(self._zeros.copy(), v_des.copy(), state, False)
-        # = np.clip(dv, -ob, ob, out=dv), bit for bit, without np.clip's ~8 us wrapper overhead
+        # = np.clip(dv, -ob, ob, out=dv), bit for bit, without np.clip's wrapper overhead
         np.maximum(dv, -self._out_bounds, out=dv)
         np.minimum(dv, self._out_bounds, out=dv)
         if self.guard is not None:

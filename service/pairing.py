@@ -36,8 +36,8 @@ class CommandHistory:
     Stored column-wise (stamps, seqs, states, Δv in four deques) rather than as Command objects:
     floats, ints, numpy arrays and tuples of floats are not tracked by Python's cyclic garbage
     collector, so a server holding thousands of commands per robot adds nothing to a full
-    collection (measured: 27 robots' histories made a full collection take 3 ms in-process and
-    8.6 ms on the busy server, a stall predict waits for). ``match``/``by_seq`` build the Command
+    collection (Command objects in the histories made full collections long enough to stall the
+    predicts that wait for them). ``match``/``by_seq`` build the Command
     they return.
     """
 

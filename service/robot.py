@@ -123,10 +123,10 @@ class RobotSlot:
         comp = private_copy(self.working)
         now = time.monotonic()
         self._model_size = comp.learner.model_size  # cheap, exact at every publication
-        # Learner.summary() can cost ~0.2-0.5 ms (LWPR walks every RF): the copy kept for the
-        # summary records is refreshed at most every SUMMARY_REFRESH s, and always while the model
-        # is small (when it changes fastest): every 0.5 s at 11 robots, it cost several ms of
-        # interpreter time per second, taken in bursts that predict had to wait behind.
+        # Learner.summary() is costly (LWPR walks every RF): the copy kept for the summary records
+        # is refreshed at most every SUMMARY_REFRESH s, and always while the model is small (when
+        # it changes fastest): every 0.5 s for every robot, it took interpreter time in bursts
+        # that predict had to wait behind.
         if now - self._summary_time >= SUMMARY_REFRESH or self._model_size < 8 or comp.learner_samples < 2:
             self._learner_summary = comp.learner.summary()  # kept (never mutated) for summary_message
             self._summary_time = now
@@ -155,8 +155,8 @@ class RobotSlot:
         """The periodic "summary" record, from the published model.
 
         The learner part is the one kept at publication (at most SUMMARY_REFRESH old): a fresh
-        Learner.summary() costs ~0.5 ms for LWPR, which made these records a third of what
-        recording cost the server. The rest is read from the compensator directly."""
+        Learner.summary() is costly for LWPR (it walks every RF), which made these records a large
+        part of what recording cost the server. The rest is read from the compensator directly."""
         pub = self.published
         comp = pub.comp
         return {

@@ -226,8 +226,8 @@ class LearningWorker:
             # after the interpreter's switch interval (the numba kernels hold the GIL).
             time.sleep(0)
         if self._learned:
-            # one call per batch: on this thread, busy with the learners' kernels in between, a
-            # call per sample cost several µs each (measured at 11 robots x 100 Hz)
+            # one call per batch: on this thread, busy with the learners' kernels in between, each
+            # call costs more than its share of a batched one
             samples, self._learned = self._learned, []
             try:
                 self._record_samples(samples, time.time_ns())

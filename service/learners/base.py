@@ -139,8 +139,8 @@ class Learner(abc.ABC):
                 raise InputError(f"{what} must be {n} numbers, got {v!r:.80}") from exc
             if a.ndim != 1 or a.shape[0] != n:
                 raise InputError(f"{what} must have shape ({n},), got shape {a.shape}")
-        # A finite sum proves every element finite; summing a short list in Python costs ~0.5 us
-        # where np.isfinite(a).all() costs ~3 us (tiny-array ufunc overhead). Only when the sum is
+        # A finite sum proves every element finite; summing a short list in Python is cheaper than
+        # np.isfinite(a).all() (tiny-array ufunc overhead). Only when the sum is
         # not finite (NaN/Inf present, or an overflow of huge finite values) do the exact check.
         if not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all():
             raise InputError(f"{what} must be finite, got {a.tolist()}")

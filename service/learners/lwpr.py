@@ -285,7 +285,7 @@ class LWPR(Learner):
     def copy(self) -> "LWPR":
         """An independent copy: the arrays are copied, the rest (hyper-parameters, ints, strings,
         never mutated after construction) is shared. The server publishes one per robot every
-        50 ms; deepcopy cost ~0.1-0.4 ms of interpreter time per copy, this a few µs plus memcpy.
+        50 ms; deepcopy walked every object in the interpreter, this copies the arrays.
 
         The RF store is copied up to the RFs in use plus the one free slot that the kernel needs
         for its next update (see update()), not its doubled capacity: a published model is only
@@ -405,7 +405,7 @@ class LWPR(Learner):
 
     @property
     def model_size(self) -> int:
-        return int(self._ist[:, K.IST_NUM].sum())  # summary() walks every RF: ~0.2-0.5 ms
+        return int(self._ist[:, K.IST_NUM].sum())  # summary() walks every RF
 
     def summary(self) -> dict[str, Any]:
         N = self.n_in

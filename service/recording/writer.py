@@ -35,8 +35,8 @@ from ffcomp.service.recording.records import LearnedSample, sample_record_of
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
-# zstd level of the live log: level 1 compresses our chunks ~30 % faster than the default 3 for
-# ~3 % larger files (measured on an SSL-load log with the previous writer)
+# zstd level of the live log: level 1 compresses our chunks faster than the default 3, for
+# slightly larger files
 ZSTD_LEVEL = 1
 SLICE = 128  # records logged per step of the writer, which yields the GIL between steps (p99 of predict)
 WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
