@@ -33,7 +33,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+
+from ffcomp.service.process import SERVE, ServerProcess, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -113,12 +114,6 @@ def cpu_seconds(pid: int) -> float:
 
 
 # --------------------------------------------------------------------------- processes
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Contention:
     """``--contended``: a busy-loop process on the first CPU, and every echo, server and router the
     bench starts pinned to that CPU beside it; the bench's own clients on the other CPUs. Echo
@@ -153,95 +148,50 @@ CONTENTION: Contention | None = None
 """set by run(contended=True) for the services started in that run"""
 
 
-class Service:
-    """A server or echo subprocess on tcp/127.0.0.1:<port>; stopped by PID (SIGTERM, then SIGKILL)."""
+class Service(ServerProcess):
+    """A server, echo or router subprocess of the bench (ffcomp.service.process), started at once on
+    tcp/127.0.0.1:<port>, pinned beside the busy loop under ``--contended``; stopped by PID
+    (SIGTERM, then SIGKILL), its output file removed."""
 
-    def __init__(self, argv: list[str], port: int, prefix: str, name: str) -> None:
-        self.port, self.prefix, self.name = port, prefix, name
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        fd, log_name = tempfile.mkstemp(prefix=f"ffcomp-bench-{name}-", suffix=".log")
-        self.log_path = Path(log_name)
+    def __init__(self, command: Sequence[str], args: Sequence[str], prefix: str, name: str) -> None:
         if CONTENTION is not None:
-            argv = CONTENTION.pinned(argv)
-        with os.fdopen(fd, "wb") as log_file:
-            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                         env=env, cwd=str(REPO))
+            command = CONTENTION.pinned(list(command))
+        super().__init__(args, prefix=prefix, command=command, cwd=REPO)
+        self.name = name
+        self.data_dir: Path | None = None  # its --data directory, when the bench chose one
+        self.start()
 
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def log_tail(self, n: int = 2000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
-
-    def wait_ready(self, client: Any, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while not client.server_available():
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_tail()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{self.name} not ready within {timeout} s:\n{self.log_tail()}")
-            time.sleep(0.02)
-
-    def wait_listening(self, timeout: float) -> None:
-        """Until the process accepts TCP connections on its port (a Zenoh client session cannot open
-        before its router listens)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                if s.connect_ex(("127.0.0.1", self.port)) == 0:
-                    return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_tail()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{self.name} not listening within {timeout} s:\n{self.log_tail()}")
-            time.sleep(0.02)
-
-    def stop(self, timeout: float = 10.0) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=10)
-        try:
-            self.log_path.unlink()
-        except OSError:
-            pass
+    def stop(self, timeout: float = 10.0) -> int:
+        code = super().stop(timeout)
+        self.remove_log()
+        return code
 
 
 def start_server(fleet_file: Path, extra_args: Sequence[str] = (), name: str = "server") -> Service:
     """`ffcomp serve` with the bench fleet and a fresh data directory next to the fleet file (its
     recordings and snapshots; nothing restored from earlier runs). ``extra_args`` come last, so
     they can override anything."""
-    port = free_port()
     data = Path(tempfile.mkdtemp(prefix=f"data-{name}-", dir=fleet_file.parent))
-    argv = [sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_SERVER,
-            "--fleet", str(fleet_file), "--data", str(data), "--log-level", "WARNING", *extra_args]
-    return Service(argv, port, PREFIX_SERVER, name)
+    service = Service(SERVE, ["--prefix", PREFIX_SERVER, "--fleet", str(fleet_file), "--data", str(data),
+                              "--log-level", "WARNING", *extra_args], PREFIX_SERVER, name)
+    service.data_dir = data
+    return service
 
 
 def start_echo() -> Service:
-    port = free_port()
-    argv = [sys.executable, "-m", "ffcomp.bench.service_echo", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_ECHO]
-    return Service(argv, port, PREFIX_ECHO, "echo")
+    return Service([sys.executable, "-m", "ffcomp.bench.service_echo"], ["--prefix", PREFIX_ECHO], PREFIX_ECHO, "echo")
 
 
 def open_client(service: Service, timeout: float = WINDOW, ready_timeout: float = 120.0) -> Any:
+    """A client of ``service`` once it serves (its liveliness token seen by the client too)."""
     from ffcomp.clients import CompensationClient
 
+    service.wait_ready(ready_timeout)
     # backoff_after=0: every tick is measured, none skipped by the client's back-off
     client = CompensationClient(service.endpoint, service.prefix, timeout=timeout, backoff_after=0)
-    try:
-        service.wait_ready(client, ready_timeout)
-    except BaseException:
+    if not client.wait_for_server(ready_timeout):
         client.close()
-        raise
+        raise RuntimeError(f"{service.name}: the client sees no server:\n{service.log_tail()}")
     return client
 
 
@@ -378,9 +328,7 @@ ROUTER_RATIO_LIMIT = 2.0  # predict p50 through one router hop at most 2x direct
 
 def start_router(connect: str) -> Service:
     """`ffcomp router` on a free port, connected to ``connect`` (the server's endpoint)."""
-    port = free_port()
-    argv = [sys.executable, "-m", "ffcomp", "router", "--listen", f"tcp/127.0.0.1:{port}", "--connect", connect]
-    return Service(argv, port, PREFIX_SERVER, "router")
+    return Service([sys.executable, "-m", "ffcomp", "router"], ["--connect", connect], PREFIX_SERVER, "router")
 
 
 def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict[str, Any]:
@@ -400,7 +348,8 @@ def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict
                            ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
             conf.insert_json5(key, value)
         routed = CompensationClient(conf, server.prefix, timeout=WINDOW, backoff_after=0)
-        server.wait_ready(routed, 60.0)
+        if not routed.wait_for_server(60.0):
+            raise RuntimeError(f"no server seen through the router:\n{router.log_tail()}")
         bots = {"direct": direct.robot("hop-direct"), "via_router": routed.robot("hop-routed")}
         tallies = {k: Tally([]) for k in bots}
         order = np.random.default_rng(2).integers(0, 2, size=n + warmup)
@@ -439,7 +388,8 @@ def qos_probe(echo: Service, rounds: int, burst_every: int = 8, burst_robots: in
                for name, ex in configs.items()}
     try:
         for c in clients.values():
-            echo.wait_ready(c, 30.0)
+            if not c.wait_for_server(30.0):
+                raise RuntimeError(f"the QoS probe's client sees no echo:\n{echo.log_tail()}")
         single: dict[str, list[float]] = {n: [] for n in configs}
         burst: dict[str, list[float]] = {n: [] for n in configs}
         ticks: dict[str, list[float]] = {n: [] for n in configs}

@@ -24,7 +24,8 @@ from ffcomp.sim.loop import IterationRunner, OmniDriver, RobotSide
 from ffcomp.sim.metrics import omni_metrics
 from ffcomp.sim.omni import TRACKING_DISTURBANCE, OmniDisturbance, OmniParams, OmniRobot
 from ffcomp.sim.progress import Progress
-from ffcomp.sim.remote import ServerCompensation, ServerProcess, free_port
+from ffcomp.service.process import ServerNotReady, free_port
+from ffcomp.sim.remote import ServerCompensation, start_server
 from ffcomp.sim.setups import SSLLink
 from ffcomp.sim.trajectories import circle, rounded_rectangle, star
 
@@ -113,16 +114,18 @@ def main(argv: list[str]) -> int:
     # the embedded default: no fleet file, the shipped presets; a fresh data folder, no restore
     extra = ["--no-restore"]
     old_logs = set(data.rglob("*.mcap")) if data.exists() else set()
-    server = ServerProcess(fleet_file=None, data_dir=data, port=port, extra=extra)
-    print(f"ffcomp demo: server on tcp/127.0.0.1:{port} (pid {server.proc.pid}), log folder {data}/", flush=True)
+    try:
+        server = start_server(None, data, port=port, extra=extra)
+    except ServerNotReady as exc:
+        print(f"ffcomp demo: the server did not come up: {exc}", file=sys.stderr)
+        return 1
+    print(f"ffcomp demo: server on tcp/127.0.0.1:{port} (pid {server.pid}), log folder {data}/", flush=True)
     client = None
     try:
-        client = CompensationClient(f"tcp/127.0.0.1:{port}", timeout=2.0)
-        deadline = time.monotonic() + 60.0
-        while not client.wait_for_server(timeout=0.5):
-            if not server.alive() or time.monotonic() > deadline:
-                print(f"ffcomp demo: the server did not come up:\n{server.log_tail()}", file=sys.stderr)
-                return 1
+        client = CompensationClient(server.endpoint, timeout=2.0)
+        if not client.wait_for_server(timeout=60.0):
+            print(f"ffcomp demo: the client sees no server:\n{server.log_tail()}", file=sys.stderr)
+            return 1
         results = _drive(client, list(FLEET)[:n_robots], iterations, args.seed)
         fleet = client.fleet()
     finally:

@@ -14,26 +14,16 @@ and predict reads the last published model, so a prediction may miss the newest 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from ffcomp.clients.client import CompensationClient, RobotClient
 from ffcomp.service.config import RobotClass
+from ffcomp.service.process import ServerProcess, serve
 from ffcomp.sim.setups import LEARNERS, VARIANTS, Backend, controller_class
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _toml_value(v: Any) -> str:
@@ -75,43 +65,15 @@ def fleet_toml(classes: dict[str, RobotClass]) -> str:
     return "\n".join(lines) + "\n"
 
 
-class ServerProcess:
-    """`python -m ffcomp serve` on 127.0.0.1:port; ended by its PID."""
-
-    def __init__(self, fleet_file: Path | None, data_dir: Path, port: int | None = None, extra: list[str] | None = None) -> None:
-        self.port = port or free_port()
-        data_dir.mkdir(parents=True, exist_ok=True)
-        self.data_dir = data_dir
-        self.log_path = data_dir / "server.log"
-        env = dict(os.environ, FFCOMP_DATA=str(data_dir))
-        cmd = [sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{self.port}",
-               "--no-multicast-scouting", "--cfg", "scouting/gossip/enabled:false", "--data", str(data_dir),
-               "--log-level", "WARNING", *(["--fleet", str(fleet_file)] if fleet_file else []), *(extra or [])]
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def log_tail(self, n: int = 2000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5.0)
-        self._log.close()
-        return int(self.proc.returncode)
+def start_server(fleet_file: Path | None, data_dir: Path, port: int | None = None, extra: Sequence[str] = (),
+                 ready_timeout: float = 60.0) -> ServerProcess:
+    """`python -m ffcomp serve` on tcp/127.0.0.1:port (a free one unless given), its data and its
+    output (``server.log``) in ``data_dir``; serving when this returns (ServerNotReady if not)."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    args = ["--no-multicast-scouting", "--cfg", "scouting/gossip/enabled:false", "--data", str(data_dir),
+            "--log-level", "WARNING", *(["--fleet", str(fleet_file)] if fleet_file else []), *extra]
+    return serve(args, port=port, env={"FFCOMP_DATA": str(data_dir)}, log_path=data_dir / "server.log",
+                 ready_timeout=ready_timeout)
 
 
 class ServerCompensation:
@@ -215,16 +177,14 @@ class ServerBackend(Backend):
         fleet = log_dir / "fleet.toml"
         fleet.write_text(fleet_toml(self.classes))
         # fresh models for every experiment: never restore snapshots or logs of an earlier run
-        self.server = ServerProcess(fleet, log_dir, port=port, extra=["--no-restore"])
+        self.server = start_server(fleet, log_dir, port=port, extra=["--no-restore"], ready_timeout=ready_timeout)
         self.client: CompensationClient | None = None
         self._ids: set[str] = set()
         try:
             # the simulation is not real time: a generous timeout keeps fallbacks for real trouble only
-            self.client = CompensationClient(f"tcp/127.0.0.1:{self.server.port}", timeout=timeout)
-            deadline = time.monotonic() + ready_timeout
-            while not self.client.wait_for_server(timeout=0.5):
-                if not self.server.alive() or time.monotonic() > deadline:
-                    raise RuntimeError(f"ffcomp serve did not come up on port {self.server.port}:\n{self.server.log_tail()}")
+            self.client = CompensationClient(self.server.endpoint, timeout=timeout)
+            if not self.client.wait_for_server(timeout=ready_timeout):
+                raise RuntimeError(f"the client sees no server on port {self.server.port}:\n{self.server.log_tail()}")
         except BaseException:
             self.close()
             raise

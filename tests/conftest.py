@@ -14,10 +14,13 @@ Helpers (plain functions, import them with ``from conftest import ...`` or use t
       *extra_args]`` (``--prefix`` is added when prefix is not the default), output to a log file,
       ``FFCOMP_DATA`` set to a fresh temporary directory (``.data_dir``; override through env),
       and waits (bounded) until the server's liveliness token ``<prefix>/server/*`` is visible.
-      Raises RuntimeError with the log tail if the server exits or does not come up in time.
-      ``ServerProcess`` has ``.proc``, ``.port``, ``.prefix``, ``.log_path``, ``.log()`` and
-      ``.stop(timeout=10.0) -> returncode`` (SIGTERM, then SIGKILL by PID after the timeout); it is
-      also a context manager that stops on exit.
+      Raises ServerNotReady (a RuntimeError) with the log tail if the server exits or does not come
+      up in time. ``ServerProcess`` is ffcomp.service.process.ServerProcess (``.proc``, ``.port``,
+      ``.prefix``, ``.log_path``, ``.log()``, ``.stop(timeout=10.0) -> returncode``: SIGTERM, then
+      SIGKILL by PID after the timeout; ``.kill()``; a context manager that stops on exit) plus
+      ``.data_dir``.
+* ``wait_for_server(port, prefix="ffcomp", timeout=60.0)`` the same wait for a server started
+      another way.
 
 Fixtures:
 
@@ -50,6 +53,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import pytest
+
+from ffcomp.service import process
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -109,105 +114,31 @@ def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> int:
     return proc.returncode
 
 
-class ServerProcess:
-    """A running `ffcomp serve` subprocess."""
+class ServerProcess(process.ServerProcess):
+    """A running `ffcomp serve` subprocess (ffcomp.service.process) with its data directory."""
 
-    def __init__(self, proc: subprocess.Popen, port: int, prefix: str, log_path: Path) -> None:
-        self.proc = proc
-        self.port = port
-        self.prefix = prefix
-        self.log_path = log_path
-        self.data_dir: Path | None = None  # FFCOMP_DATA of the server (logs/, snapshots/)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def log(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 10.0) -> int:
-        """SIGTERM, wait up to ``timeout``; then SIGKILL. Returns the exit code."""
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=10)
-        return int(self.proc.returncode)
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout=10)
-
-    def __enter__(self) -> "ServerProcess":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
+    data_dir: Path | None = None  # FFCOMP_DATA of the server (logs/, snapshots/)
 
 
-def wait_for_server(port: int, prefix: str = "ffcomp", timeout: float = 60.0,
-                    proc: subprocess.Popen | None = None, log: Callable[[], str] = lambda: "") -> None:
-    """Bounded wait until a liveliness token ``<prefix>/server/*`` is visible on ``port``."""
-    deadline = time.monotonic() + timeout
-
-    def check_alive() -> None:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"server exited with code {proc.returncode} before it was ready:\n{log()[-3000:]}")
-
-    while not _port_open(port):
-        check_alive()
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"server did not listen on port {port} within {timeout} s:\n{log()[-3000:]}")
-        time.sleep(0.05)
-    session = open_client(port)
-    try:
-        while True:
-            check_alive()
-            if list(session.liveliness().get(f"{prefix}/server/*", timeout=0.5)):
-                return
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"no liveliness token {prefix}/server/* within {timeout} s:\n{log()[-3000:]}")
-            time.sleep(0.05)
-    finally:
-        session.close()
+def wait_for_server(port: int, prefix: str = "ffcomp", timeout: float = 60.0) -> None:
+    """Bounded wait until a liveliness token ``<prefix>/server/*`` is visible on ``port`` (for a
+    server started some other way than start_server)."""
+    process.ServerProcess(port=port, prefix=prefix).wait_ready(timeout)
 
 
 def start_server(port: int | None = None, *extra_args: str, env: dict[str, str] | None = None,
                  prefix: str = "ffcomp", ready_timeout: float = 60.0) -> ServerProcess:
     """Launch `python -m ffcomp serve` on tcp/127.0.0.1:port and wait until it is ready."""
     port = free_port() if port is None else port
-    args = [sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{port}"]
-    if prefix != "ffcomp":
-        args += ["--prefix", prefix]
+    args = ["--prefix", prefix] if prefix != "ffcomp" else []
     args += list(extra_args)
-    full_env = dict(os.environ)
-    full_env["PYTHONUNBUFFERED"] = "1"
     # Recordings and snapshots go to a fresh directory per server unless the caller chooses one.
-    data_dir = Path(tempfile.mkdtemp(prefix=f"ffcomp-data-{port}-"))
-    full_env["FFCOMP_DATA"] = str(data_dir)
-    full_env.update(env or {})
-    fd, log_name = tempfile.mkstemp(prefix=f"ffcomp-serve-{port}-", suffix=".log")
-    log_path = Path(log_name)
-    with os.fdopen(fd, "wb") as log_file:
-        proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                env=full_env, cwd=str(REPO))
-    server = ServerProcess(proc, port, prefix, log_path)
+    full_env = {"FFCOMP_DATA": tempfile.mkdtemp(prefix=f"ffcomp-data-{port}-"), **(env or {})}
+    server = ServerProcess(args, port=port, prefix=prefix, env=full_env, cwd=REPO)
     server.data_dir = Path(full_env["FFCOMP_DATA"])
+    server.start()
     try:
-        wait_for_server(port, prefix, ready_timeout, proc, server.log)
+        server.wait_ready(ready_timeout)
     except BaseException:
         server.stop(timeout=5.0)
         raise

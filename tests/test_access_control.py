@@ -5,10 +5,7 @@ Every server is a real `ffcomp serve` started with the shipped configuration fil
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,6 +14,7 @@ import zenoh
 
 from conftest import REPO, free_port
 from ffcomp.clients import CompensationClient, ServerUnavailable
+from ffcomp.service.process import ServerProcess
 
 SERVER_CONFIG = REPO / "docs" / "security" / "server.json5"
 USERS = {"robot": "r0b0t-pw", "admin": "adm1n-pw"}
@@ -40,26 +38,18 @@ class _Server:
     def __init__(self, tmp: Path, listen: str, *cfg: str) -> None:
         users = tmp / "users.txt"
         users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
-        self.log = tmp / "server.log"
-        args = [sys.executable, "-m", "ffcomp", "serve", "--config", str(SERVER_CONFIG), "--listen", listen,
+        args = ["--config", str(SERVER_CONFIG), "--listen", listen,
                 "--cfg", f"transport/auth/usrpwd/dictionary_file:{json.dumps(str(users))}",
                 "--data", str(tmp / "data"), "--server-id", "secured", "--log-level", "WARNING"]
         for item in cfg:
             args += ["--cfg", item]
-        with open(self.log, "wb") as out:
-            self.proc = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.process = ServerProcess(args, listen=False, log_path=tmp / "server.log").start()
 
     def __enter__(self) -> "_Server":
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
+        self.process.stop(15.0)
 
 
 def _connect(conf: zenoh.Config, up_within: float = 20.0) -> CompensationClient:
@@ -95,7 +85,7 @@ def test_only_the_admin_may_reset_or_freeze_and_a_refused_reset_changes_nothing(
     with _Server(tmp_path, endpoint) as srv, \
             _connect(_client_config(endpoint, "robot", USERS["robot"])) as robot, \
             _connect(_client_config(endpoint, "admin", USERS["admin"])) as admin:
-        assert robot.server_available() and admin.server_available(), srv.log.read_text()[-2000:]
+        assert robot.server_available() and admin.server_available(), srv.process.log_tail(2000)
         bot = robot.robot("acl-bot")
         _train(bot)
         before = _wait_samples(admin.robot("acl-bot"), 140)  # every observation sent: nothing in flight
@@ -155,7 +145,7 @@ def test_tls_with_certificates_made_here(tmp_path) -> None:
            f"transport/link/tls/listen_certificate:{json.dumps(str(cert))}")
     with _Server(tmp_path, endpoint, *tls) as srv:
         with _connect(_client_config(endpoint, "robot", USERS["robot"], ca=ca)) as robot:
-            assert robot.server_available(), srv.log.read_text()[-2000:]
+            assert robot.server_available(), srv.process.log_tail(2000)
             assert not robot.robot("tls-bot").predict([0.1, 0.2, 0.3]).fallback
         # without the CA the server's certificate is not trusted: no link
         with CompensationClient(_client_config(endpoint, "robot", USERS["robot"]), timeout=0.5) as c:

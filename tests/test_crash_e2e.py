@@ -8,14 +8,13 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from conftest import REPO, ServerProcess, free_port, open_client, start_server, wait_for_server
+from conftest import REPO, ServerProcess, open_client, start_server
 from ffcomp.schemas import codec, keys
 from ffcomp.service import replay as replay_mod
 from ffcomp.service.recording.reader import LogSet
@@ -142,8 +141,7 @@ def test_sigkill_then_restart_recovers_the_recorded_model(tmp_path):
         newest = max((f.stat().st_mtime for f in (data / "snapshots").glob("*.snapshot")), default=0.0)
         if time.time() - newest < 0.3:
             loop.run(30)
-        os.kill(srv.pid, signal.SIGKILL)
-        srv.proc.wait(10)
+        srv.kill()
         s.close()
     finally:
         srv.stop()
@@ -238,17 +236,13 @@ def test_failing_disk_does_not_block_predict(tmp_path):
     """The server runs with a file-size limit (RLIMIT_FSIZE), so every log file fails to grow past
     30 kB with EFBIG, as a full disk fails with ENOSPC: predict keeps answering, and the server's
     stats count the write errors and the dropped records."""
-    port = free_port()
-    cmd = [sys.executable, "-c", _LIMITED.format(limit=30_000), "--listen", f"tcp/127.0.0.1:{port}",
-           "--fleet", str(_fleet(tmp_path)), "--data", str(tmp_path / "data"), "--no-snapshots",
-           "--server-id", "fulldisk", "--log-level", "ERROR"]
-    env = dict(os.environ)
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env=env, cwd=str(tmp_path))
-    srv = ServerProcess(proc, port, keys.DEFAULT_PREFIX, tmp_path / "none.log")
+    srv = ServerProcess(["--fleet", str(_fleet(tmp_path)), "--data", str(tmp_path / "data"), "--no-snapshots",
+                         "--server-id", "fulldisk", "--log-level", "ERROR"],
+                        command=[sys.executable, "-c", _LIMITED.format(limit=30_000)], cwd=tmp_path,
+                        log_path=tmp_path / "server.log").start()
     try:
-        wait_for_server(port, proc=proc)
-        s = open_client(port)
+        srv.wait_ready(60.0)
+        s = open_client(srv.port)
         loop = Loop(s)
         loop.run(300)
         stats = None

@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 from conftest import REPO, free_port, stop_process, wait_listening
+from ffcomp.service.process import ServerProcess
 from ffcomp.cli import COMMANDS
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
@@ -97,8 +98,8 @@ def test_the_compose_topology_runs_with_the_python_router(tmp_path: Path) -> Non
     server = None
     try:
         wait_listening(port, router)
-        server = subprocess.Popen([sys.executable, "-m", "ffcomp", *local(services["ffcomp"]["command"])],
-                                  stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        server = ServerProcess(local(services["ffcomp"]["command"]), command=[sys.executable, "-m", "ffcomp"],
+                               listen=False, log_path=tmp_path / "server.log").start()
         demo = subprocess.run([sys.executable, "-m", "ffcomp", *local(services["fleet-demo"]["command"]),
                                "--quick"], capture_output=True, text=True, timeout=400, cwd=str(tmp_path))
         assert demo.returncode == 0, demo.stdout[-2000:] + demo.stderr[-2000:] + (tmp_path / "procs.log").read_text()[-2000:]
@@ -109,6 +110,6 @@ def test_the_compose_topology_runs_with_the_python_router(tmp_path: Path) -> Non
         assert list((tmp_path / "data").rglob("*.mcap"))  # the server recorded to its data folder
     finally:
         if server is not None:
-            assert stop_process(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
+            assert server.stop() == 0, server.log_tail()
         stop_process(router)
         log.close()

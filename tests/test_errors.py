@@ -16,6 +16,7 @@ EXPECTED = {
     "ffcomp.service.errors": {"ConfigError": ValueError, "InputError": ValueError, "StateError": ValueError,
                               "UnavailableError": RuntimeError},
     "ffcomp.service.datalock": {"DirectoryInUse": OSError},
+    "ffcomp.service.process": {"ServerNotReady": RuntimeError},
     "ffcomp.service.recording.errors": {"RecordingConfigError": ValueError, "BadRecordError": (ValueError, TypeError),
                                         "LogNotFoundError": FileNotFoundError, "LogFormatError": ValueError},
     "ffcomp.clients.errors": {"ClientConfigError": ValueError, "ServerUnavailable": ConnectionError,

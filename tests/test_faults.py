@@ -11,6 +11,7 @@ import zenoh
 
 from conftest import client_zenoh_config, free_port, start_server, stop_process, wait_listening
 from ffcomp.clients import CompensationClient
+from ffcomp.service.process import ServerProcess
 
 
 def _loop(bot, seconds: float, t0: float) -> tuple[int, int, float]:
@@ -75,10 +76,10 @@ def test_the_client_loop_goes_on_when_the_link_drops_and_comes_back(tmp_path) ->
     log = open(tmp_path / "router.log", "wb")
     router = subprocess.Popen(router_cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     wait_listening(port, router)
-    server = subprocess.Popen([sys.executable, "-m", "ffcomp", "serve", "--mode", "client", "--connect",
-                               f"tcp/127.0.0.1:{port}", "--no-record", "--server-id", "behind-router"],
-                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    server = ServerProcess(["--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--no-record",
+                            "--server-id", "behind-router"], listen=False, log_path=tmp_path / "server.log").start()
     try:
+        server.wait_ready(30.0, config=_client_mode(port))
         with CompensationClient(_client_mode(port), timeout=0.05) as client:
             assert client.wait_for_server(30.0)
             bot = client.robot("fault-link")
@@ -90,7 +91,7 @@ def test_the_client_loop_goes_on_when_the_link_drops_and_comes_back(tmp_path) ->
             assert _until_answered(bot, 60.0) < 60.0  # both sides reconnect by themselves
             assert _loop(bot, 0.5, 20.0)[0] > 20
     finally:
-        assert stop_process(server) == 0
+        assert server.stop() == 0, server.log_tail()
         stop_process(router)
         log.close()
 

@@ -247,21 +247,22 @@ def test_fleet_pages_through_the_server(raw) -> None:
 # --------------------------------------------------------------------------- one server per data directory
 def _serve_briefly(*args: str, timeout: float = 60.0) -> tuple[int | None, str]:
     """Run `ffcomp serve ARGS` until it exits (at most ``timeout``; then it is killed by its PID and
-    the code is None): (exit code, stderr)."""
+    the code is None): (exit code, its output)."""
     import subprocess
-    import sys
 
-    from conftest import REPO, free_port
+    from conftest import REPO
+    from ffcomp.service.process import ServerProcess
 
-    proc = subprocess.Popen([sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{free_port()}", *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=str(REPO))
+    srv = ServerProcess(args, cwd=REPO).start()
     try:
-        _, err = proc.communicate(timeout=timeout)
-        return proc.returncode, err
+        assert srv.proc is not None
+        code: int | None = srv.proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        _, err = proc.communicate(timeout=10)
-        return None, err
+        srv.kill()
+        code = None
+    out = srv.log()
+    srv.remove_log()
+    return code, out
 
 
 def test_a_second_server_on_the_same_data_directory_refuses_to_start(server_factory, tmp_path) -> None:

@@ -12,6 +12,7 @@ import zenoh
 
 from conftest import free_port, stop_process, wait_listening
 from ffcomp.clients import CompensationClient
+from ffcomp.service.process import ServerProcess
 
 FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"  # class "ssl": LWPR, min_samples 20
 
@@ -32,10 +33,10 @@ def test_server_and_client_learn_through_a_router(tmp_path) -> None:
     server = None
     try:
         wait_listening(port, router)
-        server = subprocess.Popen(
-            [sys.executable, "-m", "ffcomp", "serve", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
-             "--fleet", str(FLEET), "--data", tempfile.mkdtemp(dir=tmp_path), "--server-id", "routed"],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        server = ServerProcess(["--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--fleet", str(FLEET),
+                                "--data", tempfile.mkdtemp(dir=tmp_path), "--server-id", "routed"],
+                               listen=False, log_path=tmp_path / "server.log").start()
+        server.wait_ready(30.0, config=_client_mode(port))
         with CompensationClient(_client_mode(port), timeout=1.0) as client:
             assert client.wait_for_server(30.0), (tmp_path / "procs.log").read_text()[-2000:]
             # the client's only link is the router
@@ -61,6 +62,6 @@ def test_server_and_client_learn_through_a_router(tmp_path) -> None:
             assert any(entry["robot"] == "via-router" for listing in fleet for entry in listing["robots"])
     finally:
         if server is not None:
-            assert stop_process(server) == 0, (tmp_path / "procs.log").read_text()[-2000:]
+            assert server.stop() == 0, server.log_tail()
         assert stop_process(router) == 0
         log.close()
