@@ -513,11 +513,11 @@ def server_stats(client: Any) -> dict[str, Any] | None:
     return None
 
 
-def _handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
+def handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
     if not stats:
         return None
     out = {}
-    for name in ("predict_handler_us", "observe_handler_us"):
+    for name in ("predict_handler_us", "predict_handler_cpu_us", "observe_handler_us"):
         h = stats.get(name) or {}
         out[name] = {k: h.get(k) for k in ("mean", "p50", "p99")}
     learning = stats.get("learning") or {}
@@ -565,7 +565,7 @@ def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration:
     }
     entry["held_p99_5ms"] = held(entry, P99_LIMIT_US)
     if counters:  # the server's own view of its handler times (its recent-window tally)
-        entry["server_handlers"] = _handler_brief(server_stats(client))
+        entry["server_handlers"] = handler_brief(server_stats(client))
     return entry
 
 
@@ -663,6 +663,7 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
                          "writer_cpu_us_per_msg": (round(1e6 * sum(writer) / max(1, msgs), 2)
                                                    if None not in writer else None),
                          "segments_cpu_us_per_msg": [e["server_cpu_us_per_msg"] for e in entries],
+                         "segments_timeouts": [e["timeouts"] for e in entries],
                          "timeouts": sum(e["timeouts"] for e in entries),
                          **percentiles_us(rtts[name]),
                          "learned": sum(e["learned"] for e in entries),

@@ -29,8 +29,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ffcomp.bench.service import (DEADLINE, SimRobot, Tally, cpu_seconds, machine_note, open_client,
-                                  percentiles_us, server_stats, start_server, write_fleet_file)
+from ffcomp.bench.late_replies import Sent, cpu_times, explain
+from ffcomp.bench.service import (DEADLINE, WINDOW, SimRobot, Tally, ab_fleet, cpu_seconds, handler_brief,
+                                  machine_note, open_client, percentiles_us, server_stats, start_echo, start_server,
+                                  write_fleet_file)
 
 P99_LIMIT_US = 5000.0
 RSS_GROWTH_LIMIT_MB = 20.0
@@ -49,20 +51,25 @@ def _model_sizes(client: Any) -> int:
     return sum(int(e.get("model_size", 0)) for listing in client.fleet(timeout=5.0) for e in listing["robots"])
 
 
-def _tick(client: Any, robots: list[SimRobot], t: float, tally: Tally) -> None:
+def _tick(client: Any, robots: list[SimRobot], t: float, tally: Tally, sent: list[Sent] | None = None) -> None:
     for group in (robots[i:i + BATCH] for i in range(0, len(robots), BATCH)):
+        send_ns = time.time_ns()
         results = client.predict_batch({sim.bot.robot_id: sim.v_des(t) for sim in group}, t=t)
+        late_before = tally.timeouts
         for sim in group:
             r = results[sim.bot.robot_id]
             sim.commanded(t, r.v_cmd, r.seq)
             tally.add(r)
+        if sent is not None:
+            rtt = max((WINDOW if r.rtt is None else r.rtt) for r in results.values())
+            sent.append(Sent(t, send_ns, rtt, tally.timeouts - late_before))
         due = {sim.bot.robot_id: m for sim in group if (m := sim.measurement_due()) is not None}
         if due:
             client.observe_batch({rid: m[1] for rid, m in due.items()}, t={rid: m[0] for rid, m in due.items()})
 
 
 def _paced_windows(client: Any, robots: list[SimRobot], hz: float, seconds: float, window: float,
-                   on_window, poll_fleet_hz: float = 0.0) -> None:
+                   on_window, poll_fleet_hz: float = 0.0, sent: list[Sent] | None = None) -> None:
     """Drive the fleet at ``hz`` for ``seconds``; call on_window(index, tally) every ``window`` s."""
     period = 1.0 / hz
     clock = robots[0].bot._clock
@@ -74,7 +81,7 @@ def _paced_windows(client: Any, robots: list[SimRobot], hz: float, seconds: floa
         if now < next_tick:
             time.sleep(next_tick - now)
         next_tick = max(next_tick + period, time.perf_counter() - period)
-        _tick(client, robots, clock(), tally)
+        _tick(client, robots, clock(), tally, sent)
         now = time.perf_counter()
         if poll_fleet_hz and now >= next_poll:
             client.fleet(timeout=2.0)  # what a dashboard does; must not stall the predicts
@@ -94,18 +101,29 @@ def soak(fleet_file: Path, minutes: float, window: float, warmup_windows: int) -
         robots = [SimRobot(client, f"soak{i:02d}", i, 100.0) for i in range(11)]
         rows: list[dict[str, Any]] = []
         cpu = [cpu_seconds(srv.pid)]
+        machine = [cpu_times()]
+        sent: list[Sent] = []
 
         def on_window(i: int, tally: Tally) -> None:
             cpu.append(cpu_seconds(srv.pid))
+            machine.append(cpu_times())
+            m0, m1 = machine[-2], machine[-1]
+            total = max(1e-9, m1["total"] - m0["total"])
             rows.append({"window": i, **percentiles_us(tally.rtts), "n": len(tally.rtts), "timeouts": tally.timeouts,
                          "rss_mb": round(rss_mb(srv.pid), 1), "model_size_total": _model_sizes(client),
-                         "server_cpu_fraction": round((cpu[-1] - cpu[-2]) / window, 3)})
+                         "server_cpu_fraction": round((cpu[-1] - cpu[-2]) / window, 3),
+                         # of all CPUs' time in the window: taken by the hypervisor, and idle
+                         "machine_steal_fraction": round((m1["steal"] - m0["steal"]) / total, 3),
+                         "machine_idle_fraction": round((m1["idle"] - m0["idle"]) / total, 3)})
             r = rows[-1]
             print(f"  soak window {i:3d}: p50 {r['rtt_us_p50']:7.0f} us  p99 {r['rtt_us_p99']:7.0f} us  "
-                  f"timeouts {r['timeouts']:4d}  RSS {r['rss_mb']:6.1f} MB  model sizes {r['model_size_total']}",
+                  f"timeouts {r['timeouts']:4d}  RSS {r['rss_mb']:6.1f} MB  model sizes {r['model_size_total']}  "
+                  f"steal {r['machine_steal_fraction']:.2f} idle {r['machine_idle_fraction']:.2f}",
                   file=sys.stderr, flush=True)
 
-        _paced_windows(client, robots, 100.0, 60.0 * minutes, window, on_window)
+        _paced_windows(client, robots, 100.0, 60.0 * minutes, window, on_window, sent=sent)
+        final_stats = server_stats(client) or {}
+        gc_long = final_stats.get("gc_long_pauses") or []
     finally:
         client.close()
         srv.stop()
@@ -117,6 +135,16 @@ def soak(fleet_file: Path, minutes: float, window: float, warmup_windows: int) -
            "timeouts": sum(r["timeouts"] for r in rows), "p99_median_us": statistics.median(p99s),
            "p99_worst_us": max(p99s), "rss_growth_after_warmup_mb": round(growth, 1),
            "model_size_first_last": sizes}
+    assert srv.data_dir is not None
+    out["late_replies"] = explain(sent, DEADLINE, [srv.data_dir / "logs"], gc_long)
+    if len(rows) >= 3:  # do the timeouts follow how busy the whole machine was?
+        idle = [r["machine_idle_fraction"] for r in rows]
+        late = [r["timeouts"] for r in rows]
+        if statistics.pstdev(idle) > 0 and statistics.pstdev(late) > 0:
+            out["timeouts_vs_machine_idle_correlation"] = round(statistics.correlation(idle, late), 3)
+    # the server's own handler times (wall and CPU, its recent window): wall far above CPU = the
+    # handler waited (for the GIL, or for a CPU)
+    out["server_handlers"] = handler_brief(final_stats)
     out["targets"] = {"no_timeouts": out["timeouts"] == 0,
                       "p99_stable": out["p99_worst_us"] <= 2.0 * out["p99_median_us"],
                       "rss_growth_20mb": growth <= RSS_GROWTH_LIMIT_MB,
@@ -211,6 +239,40 @@ def overload(fleet_file: Path, seconds: float, step_seconds: float) -> dict[str,
     return out
 
 
+CAUSE_VARIANTS: dict[str, list[str]] = {"server": [], "no_record": ["--no-record"],
+                                        "no_snapshots": ["--snapshot-interval", "0"],
+                                        "background_nice": ["--background-nice", "10"]}
+
+
+def causes(fleet_file: Path, seconds: float, segments: int) -> dict[str, Any]:
+    """What the soak's timeouts come from: its load (11 x 100 Hz, batched) against the bare echo
+    (decode, zero reply: no learning, recording, snapshots or GC pressure of the server) and the
+    server as shipped, without recording and without periodic snapshots, all running at once, in
+    alternating (ABBA) segments so that each sees the same machine. Timeouts per variant."""
+    servers = {name: start_server(fleet_file, args, name=name) for name, args in CAUSE_VARIANTS.items()}
+    servers["echo"] = start_echo()
+    variants = {"echo": [], **CAUSE_VARIANTS}
+    ab = ab_fleet(servers, variants, 11, 100, seconds, segments, modes=(True,))
+    out: dict[str, Any] = {"seconds_each": seconds, "segments": segments, "variants": variants}
+    for name in variants:
+        e = ab[name + "_batch"]
+        predicts = 11 * 100 * seconds  # requested; the achieved count is in the segments
+        out[name] = {"timeouts": e["timeouts"], "timeout_rate": round(e["timeouts"] / max(1.0, predicts), 5),
+                     "segments_timeouts": e["segments_timeouts"],
+                     "rtt_us_p50": e["rtt_us_p50"], "rtt_us_p99": e["rtt_us_p99"],
+                     "server_cpu_us_per_msg": e["server_cpu_us_per_msg"]}
+    # per segment against the server as shipped (each segment runs every variant back to back)
+    base = out["server"]["segments_timeouts"]
+    out["paired_vs_server"] = {
+        name: {"fewer_in_segments": sum(v < b for v, b in zip(out[name]["segments_timeouts"], base)),
+               "more_in_segments": sum(v > b for v, b in zip(out[name]["segments_timeouts"], base)),
+               "median_difference": statistics.median(v - b for v, b in zip(out[name]["segments_timeouts"], base))}
+        for name in variants if name != "server"}
+    out["targets"] = {"server_no_more_timeouts_than_echo_x2":
+                      out["server"]["timeouts"] <= 2 * max(1, out["echo"]["timeouts"])}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="ffcomp bench soak", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="seconds per case (a smoke check)")
@@ -219,11 +281,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=1000, help="fleet case robots (default 1000)")
     p.add_argument("--fleet-minutes", type=float, default=5.0, help="fleet case length (default 5)")
     p.add_argument("--overload-seconds", type=float, default=60.0, help="overload case length (default 60)")
-    p.add_argument("--only", choices=("soak", "fleet", "overload"), action="append", help="run only these cases")
+    p.add_argument("--causes-seconds", type=float, default=120.0,
+                   help="causes case: seconds per variant (default 120, in segments of 4 s)")
+    p.add_argument("--only", choices=("soak", "fleet", "overload", "causes"), action="append",
+                   help="run only these cases (causes is not run unless named)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
     args = p.parse_args(argv)
     if args.quick:
         args.minutes, args.window, args.robots, args.fleet_minutes, args.overload_seconds = 0.25, 5.0, 100, 0.15, 6.0
+        args.causes_seconds = 4.0
     cases = args.only or ["soak", "fleet", "overload"]
     res: dict[str, Any] = {"bench": "soak", "version": 1, "quick": args.quick, "machine": machine_note(),
                            "deadline_ms": DEADLINE * 1e3}
@@ -240,6 +306,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[bench soak] overload: 4 x the largest fleet held, {args.overload_seconds:g} s",
                   file=sys.stderr, flush=True)
             res["overload"] = overload(fleet_file, args.overload_seconds, 2.0 if args.quick else 6.0)
+        if "causes" in cases:
+            print(f"[bench soak] causes: the soak load against the echo and the server with parts off, ABBA, "
+                  f"{args.causes_seconds:g} s each", file=sys.stderr, flush=True)
+            res["causes"] = causes(fleet_file, args.causes_seconds, max(1, round(args.causes_seconds / 4.0)))
     res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
     for name in cases:
         r = res[name]
@@ -248,7 +318,16 @@ def main(argv: list[str] | None = None) -> int:
                                    "rss_growth_after_warmup_mb", "predicts_per_s", "held_robots",
                                    "overload_robots", "queue_max_seen", "queue_bound", "dropped_during",
                                    "predicts_answered_fraction") if k in r}
+        if name == "causes":
+            brief = {v: {k: r[v][k] for k in ("timeouts", "rtt_us_p50", "rtt_us_p99")} for v in r["variants"]}
         print(f"{name:<9} {json.dumps(brief)}\n          targets: {targets}")
+        lr = r.get("late_replies")
+        if lr:
+            print(f"          late batches {lr['late_batches']} of {lr['batches']} (robot replies "
+                  f"{lr['late_robot_replies']}): mostly on the way to the server's reply {lr['late_mostly_to_server']}, "
+                  f"mostly on the way back {lr['late_mostly_back']}; during a long GC pause {lr['late_with_gc_pause']}, "
+                  f"near a snapshot pass {lr['late_near_snapshot']}; median to-server "
+                  f"{lr.get('to_server_us_median_late')} us late vs {lr.get('to_server_us_median_on_time')} us on time")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")
         print(f"\nwrote {args.json}")

@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--server-id", help="id in the liveliness token <prefix>/server/<id> (default: host-pid)")
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--background-nice", type=int, default=0, metavar="N",
+                   help="raise the nice value of the learning, recording and snapshot threads by N (Linux; "
+                   "0 = as the process)")
     add_zenoh_args(p)
     from ffcomp.service.persistence import add_arguments as add_persistence_args
 
@@ -136,7 +139,14 @@ def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, per
         # lives as long as the process: out of the cyclic collector's reach, a full collection no
         # longer walks it (its full collections stalled predicts past the client's timeout at the
         # SSL load; docs/measurements.md).
-        server.run(stop, on_started=gc.freeze)
+        def started() -> None:
+            gc.freeze()
+            if args.background_nice:
+                from ffcomp.service.priority import lower_background_threads
+
+                log.info("background threads niced: %s", lower_background_threads(args.background_nice))
+
+        server.run(stop, on_started=started)
     except Exception as exc:  # e.g. the listen endpoint is taken
         log.error("server failed: %s: %s", type(exc).__name__, exc)
         return 1

@@ -527,6 +527,7 @@ class Server:
             "predict_handler_cpu_us": self.predict_cpu.summary_us(),
             "observe_handler_us": self.observe_time.summary_us(),
             "gc_pause_us": self.gc_pauses.summary_us(),
+            "gc_long_pauses": self.gc_pauses.long_pauses(),
             "learning": {"queued": w.queued(), "capacity": w.capacity, "dropped": w.dropped,
                          "processed": w.processed, "internal_errors": w.internal_errors, "last_error": w.last_error},
             "errors_unattributed": self.errors_unattributed,

@@ -33,20 +33,28 @@ class Tally:
         }
 
 
+LONG_PAUSE_NS = 1_000_000  # a collection at least this long is kept with its wall-clock time
+
+
 class GcPauses:
     """Pauses of Python's cyclic garbage collector, per generation (a predict that arrives during a
-    collection waits for it: this is where to look when rare stalls show up). ``install()`` adds
-    a gc callback; ``uninstall()`` removes it."""
+    collection waits for it: this is where to look when rare stalls show up), and the last long
+    ones with their wall-clock start (:meth:`long_pauses`), to be matched with late replies.
+    ``install()`` adds a gc callback; ``uninstall()`` removes it."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep_long: int = 256) -> None:
         self.pauses = [Tally(keep=1024) for _ in range(3)]
         self._start_ns = 0
+        self._long: deque[tuple[int, int, int]] = deque(maxlen=keep_long)  # (start time_ns, generation, ns)
 
     def _callback(self, phase: str, info: dict[str, Any]) -> None:
         if phase == "start":
             self._start_ns = time.perf_counter_ns()
         else:
-            self.pauses[info["generation"]].add(time.perf_counter_ns() - self._start_ns)
+            ns = time.perf_counter_ns() - self._start_ns
+            self.pauses[info["generation"]].add(ns)
+            if ns >= LONG_PAUSE_NS:
+                self._long.append((time.time_ns() - ns, info["generation"], ns))
 
     def install(self) -> "GcPauses":
         if self._callback not in gc.callbacks:
@@ -59,3 +67,7 @@ class GcPauses:
 
     def summary_us(self) -> dict[str, Any]:
         return {f"gen{g}": t.summary_us() for g, t in enumerate(self.pauses)}
+
+    def long_pauses(self) -> list[dict[str, int]]:
+        """The last long collections, oldest first: wall-clock start (ns), generation, length (µs)."""
+        return [{"time_ns": t, "generation": g, "us": ns // 1000} for t, g, ns in list(self._long)]
