@@ -33,7 +33,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+
+from ffcomp.service.process import SERVE, ServerProcess, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -113,12 +114,6 @@ def cpu_seconds(pid: int) -> float:
 
 
 # --------------------------------------------------------------------------- processes
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Contention:
     """``--contended``: a busy-loop process on the first CPU, and every echo, server and router the
     bench starts pinned to that CPU beside it; the bench's own clients on the other CPUs. Echo
@@ -153,95 +148,50 @@ CONTENTION: Contention | None = None
 """set by run(contended=True) for the services started in that run"""
 
 
-class Service:
-    """A server or echo subprocess on tcp/127.0.0.1:<port>; stopped by PID (SIGTERM, then SIGKILL)."""
+class Service(ServerProcess):
+    """A server, echo or router subprocess of the bench (ffcomp.service.process), started at once on
+    tcp/127.0.0.1:<port>, pinned beside the busy loop under ``--contended``; stopped by PID
+    (SIGTERM, then SIGKILL), its output file removed."""
 
-    def __init__(self, argv: list[str], port: int, prefix: str, name: str) -> None:
-        self.port, self.prefix, self.name = port, prefix, name
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        fd, log_name = tempfile.mkstemp(prefix=f"ffcomp-bench-{name}-", suffix=".log")
-        self.log_path = Path(log_name)
+    def __init__(self, command: Sequence[str], args: Sequence[str], prefix: str, name: str) -> None:
         if CONTENTION is not None:
-            argv = CONTENTION.pinned(argv)
-        with os.fdopen(fd, "wb") as log_file:
-            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                                         env=env, cwd=str(REPO))
+            command = CONTENTION.pinned(list(command))
+        super().__init__(args, prefix=prefix, command=command, cwd=REPO)
+        self.name = name
+        self.data_dir: Path | None = None  # its --data directory, when the bench chose one
+        self.start()
 
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def log_tail(self, n: int = 2000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
-
-    def wait_ready(self, client: Any, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while not client.server_available():
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_tail()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{self.name} not ready within {timeout} s:\n{self.log_tail()}")
-            time.sleep(0.02)
-
-    def wait_listening(self, timeout: float) -> None:
-        """Until the process accepts TCP connections on its port (a Zenoh client session cannot open
-        before its router listens)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                if s.connect_ex(("127.0.0.1", self.port)) == 0:
-                    return
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_tail()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{self.name} not listening within {timeout} s:\n{self.log_tail()}")
-            time.sleep(0.02)
-
-    def stop(self, timeout: float = 10.0) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=10)
-        try:
-            self.log_path.unlink()
-        except OSError:
-            pass
+    def stop(self, timeout: float = 10.0) -> int:
+        code = super().stop(timeout)
+        self.remove_log()
+        return code
 
 
 def start_server(fleet_file: Path, extra_args: Sequence[str] = (), name: str = "server") -> Service:
     """`ffcomp serve` with the bench fleet and a fresh data directory next to the fleet file (its
     recordings and snapshots; nothing restored from earlier runs). ``extra_args`` come last, so
     they can override anything."""
-    port = free_port()
     data = Path(tempfile.mkdtemp(prefix=f"data-{name}-", dir=fleet_file.parent))
-    argv = [sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_SERVER,
-            "--fleet", str(fleet_file), "--data", str(data), "--log-level", "WARNING", *extra_args]
-    return Service(argv, port, PREFIX_SERVER, name)
+    service = Service(SERVE, ["--prefix", PREFIX_SERVER, "--fleet", str(fleet_file), "--data", str(data),
+                              "--log-level", "WARNING", *extra_args], PREFIX_SERVER, name)
+    service.data_dir = data
+    return service
 
 
 def start_echo() -> Service:
-    port = free_port()
-    argv = [sys.executable, "-m", "ffcomp.bench.service_echo", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_ECHO]
-    return Service(argv, port, PREFIX_ECHO, "echo")
+    return Service([sys.executable, "-m", "ffcomp.bench.service_echo"], ["--prefix", PREFIX_ECHO], PREFIX_ECHO, "echo")
 
 
 def open_client(service: Service, timeout: float = WINDOW, ready_timeout: float = 120.0) -> Any:
+    """A client of ``service`` once it serves (its liveliness token seen by the client too)."""
     from ffcomp.clients import CompensationClient
 
+    service.wait_ready(ready_timeout)
     # backoff_after=0: every tick is measured, none skipped by the client's back-off
     client = CompensationClient(service.endpoint, service.prefix, timeout=timeout, backoff_after=0)
-    try:
-        service.wait_ready(client, ready_timeout)
-    except BaseException:
+    if not client.wait_for_server(ready_timeout):
         client.close()
-        raise
+        raise RuntimeError(f"{service.name}: the client sees no server:\n{service.log_tail()}")
     return client
 
 
@@ -378,9 +328,7 @@ ROUTER_RATIO_LIMIT = 2.0  # predict p50 through one router hop at most 2x direct
 
 def start_router(connect: str) -> Service:
     """`ffcomp router` on a free port, connected to ``connect`` (the server's endpoint)."""
-    port = free_port()
-    argv = [sys.executable, "-m", "ffcomp", "router", "--listen", f"tcp/127.0.0.1:{port}", "--connect", connect]
-    return Service(argv, port, PREFIX_SERVER, "router")
+    return Service([sys.executable, "-m", "ffcomp", "router"], ["--connect", connect], PREFIX_SERVER, "router")
 
 
 def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict[str, Any]:
@@ -400,7 +348,8 @@ def via_router(server: Service, n: int, warmup: int, hz: float = 1000.0) -> dict
                            ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
             conf.insert_json5(key, value)
         routed = CompensationClient(conf, server.prefix, timeout=WINDOW, backoff_after=0)
-        server.wait_ready(routed, 60.0)
+        if not routed.wait_for_server(60.0):
+            raise RuntimeError(f"no server seen through the router:\n{router.log_tail()}")
         bots = {"direct": direct.robot("hop-direct"), "via_router": routed.robot("hop-routed")}
         tallies = {k: Tally([]) for k in bots}
         order = np.random.default_rng(2).integers(0, 2, size=n + warmup)
@@ -439,7 +388,8 @@ def qos_probe(echo: Service, rounds: int, burst_every: int = 8, burst_robots: in
                for name, ex in configs.items()}
     try:
         for c in clients.values():
-            echo.wait_ready(c, 30.0)
+            if not c.wait_for_server(30.0):
+                raise RuntimeError(f"the QoS probe's client sees no echo:\n{echo.log_tail()}")
         single: dict[str, list[float]] = {n: [] for n in configs}
         burst: dict[str, list[float]] = {n: [] for n in configs}
         ticks: dict[str, list[float]] = {n: [] for n in configs}
@@ -485,7 +435,7 @@ def _tick_per_robot(robots: list[SimRobot], t: float, tally: Tally, record: bool
         if record:
             tally.add(r)
     # observations after the replies: sent before them they compete with the predicts for the
-    # server's GIL (measured here: SSL p50 3.3 ms against 1.7-2.3 ms)
+    # server's GIL (docs/measurements.md)
     return sum(sim.observe_due() for sim in robots)
 
 
@@ -563,11 +513,11 @@ def server_stats(client: Any) -> dict[str, Any] | None:
     return None
 
 
-def _handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
+def handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
     if not stats:
         return None
     out = {}
-    for name in ("predict_handler_us", "observe_handler_us"):
+    for name in ("predict_handler_us", "predict_handler_cpu_us", "observe_handler_us"):
         h = stats.get(name) or {}
         out[name] = {k: h.get(k) for k in ("mean", "p50", "p99")}
     learning = stats.get("learning") or {}
@@ -615,7 +565,7 @@ def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration:
     }
     entry["held_p99_5ms"] = held(entry, P99_LIMIT_US)
     if counters:  # the server's own view of its handler times (its recent-window tally)
-        entry["server_handlers"] = _handler_brief(server_stats(client))
+        entry["server_handlers"] = handler_brief(server_stats(client))
     return entry
 
 
@@ -713,6 +663,7 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
                          "writer_cpu_us_per_msg": (round(1e6 * sum(writer) / max(1, msgs), 2)
                                                    if None not in writer else None),
                          "segments_cpu_us_per_msg": [e["server_cpu_us_per_msg"] for e in entries],
+                         "segments_timeouts": [e["timeouts"] for e in entries],
                          "timeouts": sum(e["timeouts"] for e in entries),
                          **percentiles_us(rtts[name]),
                          "learned": sum(e["learned"] for e in entries),
@@ -727,33 +678,66 @@ def ab_fleet(servers: dict[str, Service], variants: dict[str, Sequence[str]], n_
 
 RECORDING_TARGET = 0.10  # issue 5: recording may cost at most 10 % more server CPU at the SSL rate
 RECORDING_VARIANTS: dict[str, Sequence[str]] = {"no_record": ["--no-record"], "record": []}
+LIVEVIEW_TARGET = 0.10  # issue 15: the live view with one client may cost at most 10 % more server CPU
 
 
-def recording_overhead(servers: dict[str, Service], seconds: float, segments: int) -> dict[str, Any]:
-    """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
-    fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS).
+def liveview_variants() -> dict[str, Sequence[str]]:
+    """The same server without and with ``--foxglove`` (on a free port); both record (the default)."""
+    return {"no_view": [], "view": ["--foxglove", str(free_port())]}
+
+
+def overhead(ab: dict[str, Any], base: str, variant: str, target: float,
+             suffixes: Sequence[str] = ("", "_batch")) -> None:
+    """Adds to ``ab`` (from :func:`ab_fleet`) what ``variant`` costs over ``base``, per mode suffix.
 
     Two estimates of the same ratio: the median over segment pairs (each pair: the two variants
     back to back, ABBA) of the pair's ratio, which a slow spell of the shared machine (+-15 % on
     single segments) does not move, and the ratio of the totals, which counts every segment's cost
     (a rare burst too). The target is met only if both are within it."""
-    ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
-    ab["target_max_fraction"] = RECORDING_TARGET
-    for suffix in ("", "_batch"):
-        base = ab["no_record" + suffix]["server_cpu_us_per_msg"]
-        rec = ab["record" + suffix]["server_cpu_us_per_msg"]
-        pairs = zip(ab["record" + suffix]["segments_cpu_us_per_msg"], ab["no_record" + suffix]["segments_cpu_us_per_msg"])
-        per_pair = [r / b - 1.0 for r, b in pairs if b > 0]
+    ab["target_max_fraction"] = target
+    for suffix in suffixes:
+        b = ab[base + suffix]["server_cpu_us_per_msg"]
+        v = ab[variant + suffix]["server_cpu_us_per_msg"]
+        pairs = zip(ab[variant + suffix]["segments_cpu_us_per_msg"], ab[base + suffix]["segments_cpu_us_per_msg"])
+        per_pair = [x / y - 1.0 for x, y in pairs if y > 0]
         frac = round(float(np.median(per_pair)), 4) if per_pair else None
         ab["overhead_fraction" + suffix] = frac
         ab["overhead_fraction_quartiles" + suffix] = ([round(float(q), 4) for q in np.percentile(per_pair, [25, 75])]
                                                       if per_pair else None)
-        pooled = round(rec / base - 1.0, 4) if base > 0 else None
+        pooled = round(v / b - 1.0, 4) if b > 0 else None
         ab["overhead_fraction_pooled" + suffix] = pooled
-        ab["met" + suffix] = frac is not None and pooled is not None and max(frac, pooled) <= RECORDING_TARGET
+        ab["met" + suffix] = frac is not None and pooled is not None and max(frac, pooled) <= target
         ab["overhead_fraction_segments" + suffix] = [round(x, 4) for x in per_pair]
+        for p in ("rtt_us_p50", "rtt_us_p99"):  # the predicts' round trips, same segments
+            ab[f"{p}_ratio{suffix}"] = round(ab[variant + suffix][p] / ab[base + suffix][p], 3)
+
+
+def recording_overhead(servers: dict[str, Service], seconds: float, segments: int) -> dict[str, Any]:
+    """Server CPU per message at the SSL load (11 x 100 Hz) with recording on (the default, to a
+    fresh directory) against ``--no-record``; ``servers`` from start_variants(RECORDING_VARIANTS)."""
+    ab = ab_fleet(servers, RECORDING_VARIANTS, 11, 100, seconds, segments, modes=(False, True))
+    overhead(ab, "no_record", "record", RECORDING_TARGET)
+    for suffix in ("", "_batch"):
+        base = ab["no_record" + suffix]["server_cpu_us_per_msg"]
         writer = ab["record" + suffix]["writer_cpu_us_per_msg"]
         ab["writer_fraction" + suffix] = round(writer / base, 4) if writer is not None and base > 0 else None
+    return ab
+
+
+def liveview_overhead(servers: dict[str, Service], variants: dict[str, Sequence[str]], seconds: float,
+                      segments: int) -> dict[str, Any]:
+    """Server CPU per message and predict round trips at the SSL load (11 x 100 Hz) with
+    ``--foxglove`` and one Foxglove client subscribed to every channel, against the same server
+    without it; ``servers`` from start_variants(liveview_variants())."""
+    from ffcomp.bench.viewer import Viewer
+
+    viewer = Viewer(int(variants["view"][-1]))
+    try:
+        ab = ab_fleet(servers, variants, 11, 100, seconds, segments, modes=(False, True))
+        ab["viewer"] = viewer.counts()
+    finally:
+        viewer.close()
+    overhead(ab, "no_view", "view", LIVEVIEW_TARGET)
     return ab
 
 
@@ -772,10 +756,40 @@ def _fmt(x: Any) -> str:
     return str(x)
 
 
+def _print_overhead(ab: dict[str, Any], variant: str, base: str, title: str, part_key: str | None,
+                    part_label: str) -> None:
+    for suffix, label in (("", "one query per robot"), ("_batch", "batched")):
+        if "overhead_fraction" + suffix not in ab:
+            continue
+        q1, q3 = ab["overhead_fraction_quartiles" + suffix] or (math.nan, math.nan)
+        part = ab.get(part_key + suffix) if part_key else None
+        print(f"{title} at 11 x 100 Hz, {label}: median over {len(ab['overhead_fraction_segments' + suffix])}"
+              f" segment pairs {100 * ab['overhead_fraction' + suffix]:+.1f} % (quartiles {100 * q1:+.1f} / "
+              f"{100 * q3:+.1f} %); totals {ab[variant + suffix]['server_cpu_us_per_msg']:.0f} vs "
+              f"{ab[base + suffix]['server_cpu_us_per_msg']:.0f} us/msg = "
+              f"{100 * ab['overhead_fraction_pooled' + suffix]:+.1f} % (target <= "
+              f"{100 * ab['target_max_fraction']:.0f} % for both: {'met' if ab['met' + suffix] else 'MISSED'}); "
+              f"predict p50/p99 {ab['rtt_us_p50_ratio' + suffix]:.2f}x/{ab['rtt_us_p99_ratio' + suffix]:.2f}x"
+              + (f"; {part_label} {100 * part:.1f} %" if part is not None else ""))
+
+
+def _print_ab_cases(res: dict[str, Any]) -> None:
+    ro = res.get("recording_overhead")
+    if ro:
+        _print_overhead(ro, "record", "no_record", "recording overhead", "writer_fraction", "the writer thread alone")
+    lv = res.get("liveview_overhead")
+    if lv:
+        _print_overhead(lv, "view", "no_view", "live view overhead (one Foxglove client)", None, "")
+        print(f"  the viewer received {lv['viewer']['messages']} messages on {lv['viewer']['channels']} channels")
+
+
 def print_report(res: dict[str, Any]) -> None:
     m = res["machine"]
     print(f"\nmachine: {m.get('cpu_model', '?')} x{m.get('cpus')}, load {m.get('loadavg')}, "
           f"PSI {(m.get('pressure_cpu') or ['?'])[0]} (shared machine: timings are noisy)")
+    if res.get("only"):
+        _print_ab_cases(res)
+        return
     print(f"deadline {DEADLINE * 1e3:g} ms (later = timeout), wait window {WINDOW * 1e3:g} ms")
     c = res["settings"].get("contended")
     print(f"contended: a busy loop on CPU {c['service_cpus']} beside the echo and the server, clients on "
@@ -832,18 +846,7 @@ def print_report(res: dict[str, Any]) -> None:
         print(f"  server's own handler times (recent window): predict mean/p50/p99 "
               f"{ph['mean']}/{ph['p50']}/{ph['p99']} us,"
               f" observe {oh['mean']}/{oh['p50']}/{oh['p99']} us; server CPU {ssl['server_cpu_us_per_msg']:.0f} us/msg")
-    ro = res.get("recording_overhead")
-    if ro:
-        for suffix, label in (("", "one query per robot"), ("_batch", "batched")):
-            q1, q3 = ro["overhead_fraction_quartiles" + suffix] or (math.nan, math.nan)
-            writer = ro["writer_fraction" + suffix]
-            print(f"recording overhead at 11 x 100 Hz, {label}: median over {len(ro['overhead_fraction_segments' + suffix])}"
-                  f" segment pairs {100 * ro['overhead_fraction' + suffix]:+.1f} % (quartiles {100 * q1:+.1f} / "
-                  f"{100 * q3:+.1f} %); totals {ro['record' + suffix]['server_cpu_us_per_msg']:.0f} vs "
-                  f"{ro['no_record' + suffix]['server_cpu_us_per_msg']:.0f} us/msg = "
-                  f"{100 * ro['overhead_fraction_pooled' + suffix]:+.1f} % (target <= "
-                  f"{100 * ro['target_max_fraction']:.0f} % for both: {'met' if ro['met' + suffix] else 'MISSED'})"
-                  + (f"; the writer thread alone {100 * writer:.1f} %" if writer is not None else ""))
+    _print_ab_cases(res)
     for key, label in (("max_fleet_at_p99_5ms", "batch"), ("max_fleet_at_p99_5ms_per_robot", "per robot")):
         best = res.get(key)
         if best:
@@ -855,12 +858,13 @@ def print_report(res: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------- main
-def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, contended: bool = False) -> dict[str, Any]:
+def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, contended: bool = False,
+        only: str | None = None) -> dict[str, Any]:
     global CONTENTION
     if contended:
         CONTENTION = Contention()
     try:
-        res = _run(quick, server_args, progress)
+        res = _run_only(only, quick) if only else _run(quick, server_args, progress)
         if CONTENTION is not None:
             res["settings"]["contended"] = CONTENTION.describe()
         return res
@@ -868,6 +872,35 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, con
         if CONTENTION is not None:
             CONTENTION.stop()
             CONTENTION = None
+
+
+ONLY = ("recording", "liveview")
+
+
+def _run_only(case: str, quick: bool) -> dict[str, Any]:
+    """One of the A/B cases alone (``--only``), with the segments of a full run."""
+    res: dict[str, Any] = {"bench": "service", "version": 1, "quick": quick, "only": case, "machine": machine_note(),
+                           "settings": {"deadline_ms": DEADLINE * 1e3, "window_ms": WINDOW * 1e3, "tau_s": TAU,
+                                        "learner": "lwpr", "min_samples": MIN_SAMPLES, "contended": None}}
+    with tempfile.TemporaryDirectory(prefix="ffcomp-bench-") as tmp:
+        fleet_file = write_fleet_file(Path(tmp))
+        if case == "recording":
+            servers = start_variants(fleet_file, RECORDING_VARIANTS)
+            try:
+                res["recording_overhead"] = recording_overhead(servers, *((1.0, 1) if quick else (72.0, 24)))
+            finally:
+                for srv in servers.values():
+                    srv.stop()
+        else:
+            variants = liveview_variants()
+            servers = start_variants(fleet_file, variants)
+            try:
+                res["liveview_overhead"] = liveview_overhead(servers, variants, *((1.0, 1) if quick else (48.0, 16)))
+            finally:
+                for srv in servers.values():
+                    srv.stop()
+    res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
+    return res
 
 
 def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, Any]:
@@ -889,6 +922,8 @@ def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, A
         srv = start_server(fleet_file, server_args)
         # started now so that their start-up overlaps the measurements above; idle until then
         ab_servers = start_variants(fleet_file, RECORDING_VARIANTS)
+        lv_variants = liveview_variants()
+        lv_servers = start_variants(fleet_file, lv_variants)
         clients: list[Any] = []
         try:
             say("starting the echo and the server")
@@ -947,10 +982,14 @@ def _run(quick: bool, server_args: Sequence[str], progress: bool) -> dict[str, A
             rec_seconds, rec_segments = (1.0, 1) if quick else (72.0, 24)  # 24 pairs of 3 s per mode
             say(f"recording overhead: 11 x 100 Hz, recording on vs --no-record, {rec_segments} alternating segments")
             res["recording_overhead"] = recording_overhead(ab_servers, rec_seconds, rec_segments)
+            lv_seconds, lv_segments = (1.0, 1) if quick else (48.0, 16)
+            say(f"live view overhead: 11 x 100 Hz, --foxglove with a Foxglove client vs without, {lv_segments} "
+                "alternating segments")
+            res["liveview_overhead"] = liveview_overhead(lv_servers, lv_variants, lv_seconds, lv_segments)
         finally:
             for c in clients:
                 c.close()
-            for service in (echo, srv, *ab_servers.values()):
+            for service in (echo, srv, *ab_servers.values(), *lv_servers.values()):
                 service.stop()
     res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
     res["ssl_vs_echo"] = {mode: ssl_vs_echo(res[server_case], res[echo_case]) for mode, server_case, echo_case in
@@ -976,8 +1015,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="extra argument for `ffcomp serve` (repeatable; e.g. --server-arg=--record ...)")
     p.add_argument("--contended", action="store_true",
                    help="a busy-loop process pinned to the CPU of the echo and the server (see Contention)")
+    p.add_argument("--only", choices=ONLY, help="run only this A/B case: recording on/off, or the live view "
+                   "(--foxglove with one client) on/off")
     args = p.parse_args(argv)
-    res = run(args.quick, args.server_arg, contended=args.contended)
+    res = run(args.quick, args.server_arg, contended=args.contended, only=args.only)
     print_report(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")

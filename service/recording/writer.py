@@ -24,18 +24,19 @@ import uuid
 from collections import deque
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from ffcomp import schemas
 from ffcomp.schemas import codec
+from ffcomp.service.recording.errors import BadRecordError, RecordingConfigError
 from ffcomp.service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
 from ffcomp.service.recording.mcapfile import McapFile, write_options
-from ffcomp.service.recording.records import sample_record_of
+from ffcomp.service.recording.records import LearnedSample, sample_record_of
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
-# zstd level of the live log: level 1 compresses our chunks ~30 % faster than the default 3 for
-# ~3 % larger files (measured on an SSL-load log with the previous writer)
+# zstd level of the live log: level 1 compresses our chunks faster than the default 3, for
+# slightly larger files
 ZSTD_LEVEL = 1
 SLICE = 128  # records logged per step of the writer, which yields the GIL between steps (p99 of predict)
 WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
@@ -53,6 +54,15 @@ class _Channel:
         self.id, self.kind, self.robot = cid, kind, robot
         self.topic = topic_for(kind, robot)
         self.metadata = {"kind": kind} if robot is None else {"kind": kind, "robot": robot}
+
+
+class _Entry(NamedTuple):
+    """One queued record: its channel, the message (wire bytes, a record dict, or a
+    LearnedSample the writer thread turns into its record) and its log time."""
+
+    channel: _Channel
+    message: bytes | dict[str, Any] | LearnedSample
+    log_time_ns: Any  # an int from the server; anything else is counted and skipped by the writer
 
 
 @lru_cache(maxsize=None)
@@ -95,15 +105,15 @@ class McapRecorder:
         on_event: EventSink | None = None,
     ) -> None:
         if not flush_interval > 0:
-            raise ValueError(f"flush_interval must be > 0 s, got {flush_interval!r}")
+            raise RecordingConfigError(f"flush_interval must be > 0 s, got {flush_interval!r}")
         if queue_size < 1:
-            raise ValueError(f"queue_size must be >= 1, got {queue_size!r}")
+            raise RecordingConfigError(f"queue_size must be >= 1, got {queue_size!r}")
         if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1 byte, got {chunk_size!r}")
+            raise RecordingConfigError(f"chunk_size must be >= 1 byte, got {chunk_size!r}")
         if rotate_bytes < 1 or not rotate_seconds > 0:
-            raise ValueError(f"rotate_bytes and rotate_seconds must be > 0, got {rotate_bytes!r}, {rotate_seconds!r}")
+            raise RecordingConfigError(f"rotate_bytes and rotate_seconds must be > 0, got {rotate_bytes!r}, {rotate_seconds!r}")
         if not 1 <= zstd_level <= 22:
-            raise ValueError(f"zstd_level must be 1..22, got {zstd_level!r}")
+            raise RecordingConfigError(f"zstd_level must be 1..22, got {zstd_level!r}")
         self._options = write_options(compression, zstd_level if compression == "zstd" else 0, chunk_size)
         self.compression = compression
         self.directory = Path(directory)
@@ -121,7 +131,7 @@ class McapRecorder:
 
         # Producer side: deque.append/extend/popleft are atomic under the GIL; the length check
         # before them can overshoot queue_size by at most one call per producer thread.
-        self._queue: deque[tuple[_Channel, Any, Any]] = deque()  # (channel, message, log time)
+        self._queue: deque[_Entry] = deque()
         # Channels: registered by the first producer that records one (under the lock), then read lock-free.
         self._lock = threading.Lock()
         self._channels: dict[tuple[str, str | None], _Channel] = {}
@@ -169,7 +179,7 @@ class McapRecorder:
         if len(q) >= self.queue_size or self._closed:
             self._drop()
             return
-        q.append((ch, message, log_time_ns))
+        q.append(_Entry(ch, message, log_time_ns))
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -182,16 +192,17 @@ class McapRecorder:
         if len(q) + 1 >= self.queue_size or self._closed:
             self._drop(2)
             return
-        q.extend(((ch, request, log_time_ns), (ch2, reply, log_time_ns)))  # atomic: the pair stays whole
+        q.extend((_Entry(ch, request, log_time_ns), _Entry(ch2, reply, log_time_ns)))  # atomic: the pair stays whole
         if len(q) >= WAKE_AT:
             self._wake.set()
 
-    def record_samples(self, samples: list[tuple], log_time_ns: int) -> None:
+    def record_samples(self, samples: list[LearnedSample], log_time_ns: int) -> None:
         """record("sample", robot, sample_record_of(values), log_time_ns) for each (robot, *values)
-        of ``samples``, encoded by the writer thread. The tuples and arrays must not change
-        afterwards (the learning worker's are fresh per sample)."""
+        of ``samples`` (LearnedSamples, or plain tuples of the same fields), encoded by the writer
+        thread. The samples and their arrays must not change afterwards (the learning worker's are
+        fresh per sample)."""
         if type(log_time_ns) is not int:
-            raise TypeError(f"log_time_ns must be an int, got {type(log_time_ns).__name__}")
+            raise BadRecordError(f"log_time_ns must be an int, got {type(log_time_ns).__name__}")
         if not samples:
             return
         q = self._queue
@@ -201,10 +212,10 @@ class McapRecorder:
         channels = self._channels
         entries = []
         for s in samples:  # every channel first: a bad robot id refuses the whole batch, queues none of it
-            if type(s) is not tuple:
-                raise TypeError(f"a sample is a tuple, got {type(s).__name__}")
+            if not isinstance(s, tuple):
+                raise BadRecordError(f"a sample is a tuple, got {type(s).__name__}")
             ch = channels.get(("sample", s[0])) or self._channel("sample", s[0])
-            entries.append((ch, s, log_time_ns))
+            entries.append(_Entry(ch, s, log_time_ns))
         q.extend(entries)  # atomic: nothing gets in between
         if len(q) >= WAKE_AT:
             self._wake.set()
@@ -269,7 +280,7 @@ class McapRecorder:
     def _channel(self, kind: str, robot: str | None) -> _Channel:
         """The channel of (kind, robot), registered on first use; ValueError for a bad pair."""
         if (kind, robot is None) not in RECORD_SHAPES:
-            raise ValueError(bad_record(kind, robot))
+            raise BadRecordError(bad_record(kind, robot))
         with self._lock:
             ch = self._channels.get((kind, robot))
             if ch is None:
@@ -340,7 +351,7 @@ class McapRecorder:
             ch, message, t = popleft()
             try:
                 if type(message) is not bytes:
-                    message = encode(sample_record_of(message[1:]) if type(message) is tuple else message)
+                    message = encode(sample_record_of(message[1:]) if isinstance(message, tuple) else message)
             except Exception as exc:  # a server bug: count it, go on
                 self._encode_error(f"cannot encode {ch.kind} for {ch.robot}: {exc}")
                 continue
