@@ -4,11 +4,16 @@ A robot executes the command it received τ_cmd after it was sent and the measur
 is stamped τ_meas later, so on the sender's clock the measured velocity follows the commanded one
 (v_des + Δv actually applied) by τ = τ_cmd + τ_meas, smoothed by the robot's own response. The
 estimator explains each window of measurements by the commands through a dead time L and a first
-order lag T (the motors), ``v_meas(t) ≈ g·y(t − L) + b`` with ``y`` the commands low-passed with
-time constant T, per axis, and keeps the (T, L) that leaves the least unexplained variance
-(1 − ρ², summed over the axes), summed over the recent windows with forgetting. Modelling T is what
-makes L the dead time: fitting the delay alone also absorbs the motors' lag (measured in the SSL
-simulation: 150-170 ms for a true delay of 130 ms with 25 ms motors).
+order lag T (the motors), ``v_meas(t) ≈ G·y(t − L) + b`` with ``y`` the commands low-passed with
+time constant T and G a full gain matrix (every measured axis on every commanded axis), and keeps
+the (T, L) of the best Gaussian log-likelihood, n·Σ log(unexplained / total variance) over the
+measured axes, summed over the recent windows with forgetting. Modelling T is what makes L the dead
+time: fitting the delay alone also absorbs the motors' lag. The gain matrix is what keeps a robot
+whose axes couple (unequal wheels) from reading as a lag: on a circle the commands rotate, and a
+coupling between x and y turns them like a time shift does, which a per-axis gain cannot absorb.
+The log-likelihood weighs each axis by how much of it the commands explain, so an axis the
+measurement noise dominates (ω differentiated from a noisy heading) cannot outvote the others with
+its variance.
 
 Lags shorter than ``MIN_LAG_PERIODS`` command periods are not searched: an AI that steers on the
 measured pose (a heading controller, position feedback) puts each frame's noise into its next
@@ -18,8 +23,9 @@ that fast.
 
 Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
 periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
-the confidence reaches ``CONFIDENT``, towards the estimate rounded to whole command periods, by at
-most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]. Pure: numpy only, called by the learning worker (never on the predict path).
+the confidence reaches ``CONFIDENT``, towards the best lag of the summed table (whole command
+periods), by at most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]. Pure: numpy only,
+called by the learning worker (never on the predict path).
 """
 from __future__ import annotations
 
@@ -79,6 +85,7 @@ class DelayEstimator:
         self._votes: deque[float] = deque(maxlen=VOTES)
         self._sum: np.ndarray | None = None  # score tables summed with forgetting
         self._lags: np.ndarray | None = None
+        self._best = self.tau  # the lag of the summed table's minimum (whole periods)
         self._next = -math.inf
         self.state = DelayState(None, 0.0, None, 0)
 
@@ -122,20 +129,24 @@ class DelayEstimator:
             self._sum = self._sum * math.exp(-self.every / MEMORY) + score
             self._votes.append(float(lags[np.unravel_index(np.argmin(score), score.shape)[1]]))
             estimate = _refined_min(lags, self._sum)
+            self._best = float(lags[np.unravel_index(np.argmin(self._sum), self._sum.shape)[1]])
             votes = np.array(self._votes)
             confidence = float(np.sum(np.abs(votes - estimate) <= AGREE_PERIODS * period + 1e-9)) / VOTES
         self.state = DelayState(estimate, confidence, period, st.windows + 1)
         if self.auto and estimate is not None and period and confidence >= CONFIDENT:
-            # a whole number of periods: between two commands a τ could leave every measurement
-            # farther than the pairing tolerance from both (tolerance < half a period)
+            # the best lag on the grid of whole periods, not the refined estimate rounded: between
+            # two commands a τ could leave every measurement farther than the pairing tolerance
+            # from both (tolerance < half a period), and the valley is lopsided (a lag longer than
+            # the dead time is partly explained by a shorter time constant, a shorter one is not),
+            # which pulls the refined minimum towards the longer side
             step = MAX_STEP * period
-            target = min(max(round(estimate / period) * period, self.lo), self.hi)
+            target = min(max(self._best, self.lo), self.hi)
             self.tau = target if abs(target - self.tau) <= step else self.tau + math.copysign(step, target - self.tau)
         return self.state
 
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None
                       ) -> tuple[np.ndarray, np.ndarray] | None:
-        """(lags, unexplained variance per (time constant, lag)) of the current window, or None."""
+        """(lags, minus the log-likelihood per (time constant, lag)) of the current window, or None."""
         if period is None or self._n < MIN_MEAS or len(cmd_t) < MIN_MEAS:
             return None
         order = (np.arange(self._end - self._n, self._end)) % len(self._tbuf)  # oldest first
@@ -160,19 +171,28 @@ class DelayEstimator:
             return None
         v = v - v.mean(axis=0)
         vv = np.sum(v * v, axis=0)
-        axes = vv > 1e-12
-        if not axes.any():
+        out_axes = vv > 1e-12
+        in_axes = np.ptp(cmd_u, axis=0) > 1e-9
+        if not out_axes.any() or not in_axes.any():
             return None
-        v, vv = v[:, axes], vv[axes]
-        u = cmd_u[:, axes]
+        v, vv = v[:, out_axes], vv[out_axes]
+        u = cmd_u[:, in_axes]
+        eye = np.eye(u.shape[1])
         score = np.empty((len(LAG_PERIODS), len(lags)))
         for row, k in enumerate(LAG_PERIODS):
-            y = _low_pass(u, k)[j]  # (lags, measurements, axes)
+            y = _low_pass(u, k)[j]  # (lags, measurements, commanded axes)
             y = y - y.mean(axis=1, keepdims=True)
-            yy = np.einsum("lma,lma->la", y, y)
-            yv = np.einsum("lma,ma->la", y, v)
-            rho2 = np.where(yy > 1e-12, yv * yv / np.maximum(yy, 1e-300) / vv, 0.0)
-            score[row] = np.sum(1.0 - rho2, axis=1)
+            # every measured axis on every commanded axis (a gain matrix): a robot whose axes
+            # couple (unequal wheels) turns a circle's commands, and a per-axis fit reads that
+            # rotation as a lag
+            c = np.einsum("lma,lmb->lab", y, y)
+            b = np.einsum("lma,mc->lac", y, v)
+            ridge = 1e-9 * np.trace(c, axis1=1, axis2=2)[:, None, None] + 1e-300
+            explained = np.einsum("lac,lac->lc", b, np.linalg.solve(c + ridge * eye, b))
+            resid = np.clip(vv - explained, 1e-9 * vv, vv)
+            # the Gaussian log-likelihood of the fit (up to constants): an axis the noise dominates
+            # (ω measured from the heading) weighs by how much it explains, not by its variance
+            score[row] = len(v) * np.sum(np.log(resid / vv), axis=1)
         return lags, score
 
 
