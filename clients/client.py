@@ -19,6 +19,12 @@ Control-loop guarantees
 * ``predict`` and ``observe`` never raise. A predict that times out, gets an error reply, a reply
   it cannot read, or no reply at all (no server: Zenoh answers with 0 replies at once) returns
   ``v_cmd = v_des`` with ``fallback=True`` and a ``reason`` (see :class:`Fallback`), and counts it.
+  Except a reply that is late or lost (a timeout, no reply, a backoff after timeouts; not a
+  refusal or a bad reply): the robot keeps the compensation of its last reply,
+  ``v_cmd = v_des + Δv_last``, for at most ``hold`` seconds of the predict stamps (default 0.1 s),
+  and never while v_des is all zero. A compensation dropped for one tick is a step of the size of
+  Δv that the robot's motors and the learning signal both feel; held, consecutive commands stay
+  smooth.
   Only construction and configuration errors raise (:class:`ClientConfigError`).
 * A reply that arrives after ``timeout`` is a timeout, even if Zenoh handed it over: the result never
   depends on how late the server was. ``predict`` returns after at most about ``timeout`` plus
@@ -27,9 +33,10 @@ Control-loop guarantees
   is given) for predict *and* observe, so the server can pair a measurement with the command issued
   τ earlier by the sender's own stamps.
 * The applied Δv: the server labels each command with the Δv the robot really received. When a
-  predict falls back after its query went out (timeout, error, unreadable reply), the robot got
-  v_des unchanged, so the next observe of that robot (single or batch) lists the seq under
-  ``fallbacks`` (docs/wire.md, "The applied Δv"); nothing to do for the caller.
+  predict falls back after its query went out (timeout, error, unreadable reply), the next observe
+  of that robot (single or batch) lists the seq under ``fallbacks`` (the robot got v_des), or under
+  ``held`` with the seq whose Δv it got instead (docs/wire.md, "The applied Δv"); nothing to do for
+  the caller.
 * ``a_des`` not given: derived from successive v_des and their stamps, (v_des − v_prev)/(t − t_prev).
   The first call, a call whose stamp does not advance, and a call more than ``acc_max_gap`` seconds
   after the previous one send zeros (a stale difference is not an acceleration).
@@ -82,6 +89,7 @@ DEFAULT_ACC_MAX_GAP = 0.5  # s: v_des older than this gives no acceleration esti
 DEFAULT_ADMIN_TIMEOUT = 2.0  # s
 DEFAULT_BACKOFF_AFTER = 3  # consecutive timeouts before a robot pauses querying
 DEFAULT_BACKOFF = 0.25  # s of pause: a 1 kHz loop keeps its rate while the server does not answer
+DEFAULT_HOLD = 0.1  # s of predict stamps a timed-out predict keeps the last Δv (ten 100 Hz ticks)
 
 _ENC_MSGPACK = zenoh.Encoding(keys.ENC_MSGPACK)
 
@@ -104,9 +112,9 @@ class Fallback:
 @dataclass(frozen=True, slots=True)
 class PredictResult:
     v_cmd: np.ndarray
-    """the command to send: v_des + Δv, or v_des unchanged on fallback"""
+    """the command to send: v_des + Δv, or on fallback v_des (+ the last Δv held after a timeout)"""
     delta_v: np.ndarray
-    """the compensation in v_cmd (zeros on fallback)"""
+    """the compensation in v_cmd (on fallback zeros, or the Δv held after a timeout)"""
     fallback: bool
     """True when the server's answer was not used"""
     reason: str | None
@@ -205,17 +213,19 @@ def _read_reply(handler: Any, sent: float, timeout: float, client: "Compensation
     return reply.ok.payload.to_bytes(), rtt
 
 
-def _observe_payload(v_meas: Any, t: Any, seq: Any, fallbacks: Any = None) -> bytes:
+def _observe_payload(v_meas: Any, t: Any, seq: Any, fallbacks: Any = None, held: Any = None) -> bytes:
     """An Observe's bytes from caller input; ValueError/TypeError when it is not valid."""
     t = float(t)
     vm = _floats(v_meas, "v_meas")
     if not math.isfinite(t) or (seq is not None and (int(seq) != seq or seq < 0)):
         raise ValueError("t must be finite and seq an integer >= 0")
-    return codec.encode_observe(t, vm, None if seq is None else int(seq), fallbacks)
+    return codec.encode_observe(t, vm, None if seq is None else int(seq), fallbacks, held)
 
 
 # fallbacks whose query never left: the server has no command to relabel
 _NOT_SENT = frozenset((Fallback.BACKOFF, Fallback.BAD_INPUT, Fallback.CLOSED))
+# fallbacks of a reply that is late or lost (not refused): the last Δv is held (CompensationClient's ``hold``)
+_HOLDS = frozenset((Fallback.TIMEOUT, Fallback.NO_SERVER, Fallback.BACKOFF))
 MAX_FALLBACK_NOTICES = 64  # seqs one observe reports at most (schemas/observe.json); older ones are dropped
 
 
@@ -271,12 +281,16 @@ class RobotClient:
         self._acc_max_gap = client.acc_max_gap
         self._backoff_after = client.backoff_after
         self._backoff = client.backoff
+        self._hold = client.hold
+        self._last: tuple[int, float, np.ndarray] | None = None  # (seq, t, Δv) of the last reply used
         self._timeouts_in_row = 0
         self._backoff_until = 0.0  # time.perf_counter()
         self.stats = RobotStats()
         self._seq = 0
-        # seqs whose answer the robot did not get, reported with the next observe (docs/wire.md)
+        # seqs whose answer the robot did not get, reported with the next observe (docs/wire.md):
+        # it got v_des, or v_des plus the Δv answered for another seq (held: (seq, that seq))
         self._not_applied: deque[int] = deque(maxlen=MAX_FALLBACK_NOTICES)
+        self._held: deque[tuple[int, int]] = deque(maxlen=MAX_FALLBACK_NOTICES)
         self._prev_v: list[float] | None = None
         self._prev_t = 0.0
         self._closed = False
@@ -371,7 +385,9 @@ class RobotClient:
         st.rtt_sum += rtt
         if rtt > st.rtt_max:
             st.rtt_max = rtt
-        return PredictResult(np.array(msg["v_cmd"]), np.array(msg["delta_v"]), False, None, seq, t,
+        dv = np.array(msg["delta_v"])
+        self._last = (seq, t, dv)
+        return PredictResult(np.array(msg["v_cmd"]), dv, False, None, seq, t,
                              msg["compensating"], rtt, None, "", msg["model"])
 
     def _error_fallback(self, seq: int, t: float, v: list[float], err: Any, rtt: float) -> PredictResult:
@@ -396,14 +412,31 @@ class RobotClient:
         st = self.stats
         st.fallbacks += 1
         st.reasons[reason] = st.reasons.get(reason, 0) + 1
-        if reason not in _NOT_SENT:
-            self._not_applied.append(seq)
         if reason == Fallback.TIMEOUT:
             self._timeouts_in_row += 1
             if self._backoff_after and self._timeouts_in_row >= self._backoff_after:
                 self._backoff_until = time.perf_counter() + self._backoff
         v = _copy_array(v_des)
+        held = self._held_dv(reason, t, v)
+        if held is not None:
+            if reason not in _NOT_SENT:
+                self._held.append((seq, held[0]))
+            return PredictResult(v + held[1], held[1].copy(), True, reason, seq, t, False, rtt, error_code, detail,
+                                 None)
+        if reason not in _NOT_SENT:
+            self._not_applied.append(seq)
         return PredictResult(v, np.zeros_like(v), True, reason, seq, t, False, rtt, error_code, detail, None)
+
+    def _held_dv(self, reason: str, t: float, v: np.ndarray) -> tuple[int, np.ndarray] | None:
+        """(seq, Δv) of the last reply if this fallback keeps it: a late or lost reply, within ``hold``
+        seconds of the predict stamps, same axes, and v_des not all zero (no creep at standstill)."""
+        last = self._last
+        if last is None or reason not in _HOLDS or not self._hold:
+            return None
+        seq, t_last, dv = last
+        if not 0.0 <= t - t_last <= self._hold or v.shape != dv.shape or v.dtype.kind != "f" or not v.any():
+            return None
+        return seq, dv
 
     def _pending_fallback(self, seq: int, t: float, v_des: Any, reason: str, detail: str) -> PendingPredict:
         res = self._fallback(seq, t, v_des, reason, detail)
@@ -422,9 +455,10 @@ class RobotClient:
             if self._closed:
                 st.observe_failures += 1
                 return False
-            notices = self._not_applied
-            self._publisher.put(_observe_payload(v_meas, self._clock() if t is None else t, seq, list(notices)))
-            notices.clear()
+            self._publisher.put(_observe_payload(v_meas, self._clock() if t is None else t, seq,
+                                                 list(self._not_applied), list(self._held)))
+            self._not_applied.clear()
+            self._held.clear()
             return True
         except Exception:
             st.observe_failures += 1
@@ -468,6 +502,9 @@ class CompensationClient:
     * ``express`` (False) / ``observe_express`` (False): Zenoh express for predict / observe.
     * ``backoff_after`` (3, count; 0 = off) and ``backoff`` (0.25): pause querying after that many
       consecutive timeouts.
+    * ``hold`` (0.1; 0 = off): after a late or lost reply (timeout, no reply, backoff) the robot
+      keeps the Δv of its last reply if that reply's predict was stamped at most this long before
+      (see the module doc).
     * ``admin_timeout`` (2.0): wait for admin replies (:meth:`admin`, :meth:`fleet`).
     """
 
@@ -475,7 +512,7 @@ class CompensationClient:
                  timeout: float = DEFAULT_TIMEOUT, clock: Callable[[], float] = time.monotonic,
                  acc_max_gap: float = DEFAULT_ACC_MAX_GAP, express: bool = False, observe_express: bool = False,
                  backoff_after: int = DEFAULT_BACKOFF_AFTER, backoff: float = DEFAULT_BACKOFF,
-                 admin_timeout: float = DEFAULT_ADMIN_TIMEOUT) -> None:
+                 admin_timeout: float = DEFAULT_ADMIN_TIMEOUT, hold: float = DEFAULT_HOLD) -> None:
         try:
             keys.check_prefix(prefix)
         except ValueError as exc:
@@ -484,6 +521,8 @@ class CompensationClient:
                             ("backoff", backoff)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < math.inf):
                 raise ClientConfigError(f"{name} must be a finite number of seconds > 0, got {value!r}")
+        if isinstance(hold, bool) or not isinstance(hold, (int, float)) or not (0 <= hold < math.inf):
+            raise ClientConfigError(f"hold must be a finite number of seconds >= 0 (0: never hold), got {hold!r}")
         if isinstance(backoff_after, bool) or not isinstance(backoff_after, int) or backoff_after < 0:
             raise ClientConfigError(f"backoff_after must be an integer >= 0 (0: never back off), got {backoff_after!r}")
         if not callable(clock):
@@ -495,6 +534,7 @@ class CompensationClient:
         self.express = bool(express)
         self.backoff_after = backoff_after
         self.backoff = float(backoff)
+        self.hold = float(hold)
         self.observe_express = bool(observe_express)
         self.admin_timeout = float(admin_timeout)
         self._owns_session, self.session = self._open(config_or_session)
@@ -630,7 +670,7 @@ class CompensationClient:
             try:
                 stamp = t[rid] if isinstance(t, Mapping) else t
                 items.append((rid, _observe_payload(vm, stamp, None if seq is None else seq.get(rid),
-                                                    list(bot._not_applied))))
+                                                    list(bot._not_applied), list(bot._held))))
                 bots.append(bot)
             except Exception:
                 bot.stats.observe_failures += 1
@@ -642,6 +682,7 @@ class CompensationClient:
             self._batch_entities()[1].put(codec.encode_observe_batch(items))
             for bot in bots:
                 bot._not_applied.clear()
+                bot._held.clear()
             return len(items)
         except Exception:
             for bot in bots:

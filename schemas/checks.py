@@ -266,14 +266,15 @@ CLIPS = obj({"error_clipped": array_of(count, 0, MAX_AXES), "label_clipped": arr
 # The two messages of the hot path get hand-inlined checks (about 2x faster than the combinators);
 # the generic versions stay as their reference and the property test covers both.
 _PREDICT_REQUEST_FIELDS = frozenset(("v", "t", "seq", "v_des", "a_des", "extra"))
-_OBSERVE_FIELDS = frozenset(("v", "t", "v_meas", "seq", "fallbacks"))
-MAX_FALLBACKS = 64  # seqs one Observe may report as not applied (docs/wire.md)
+_OBSERVE_FIELDS = frozenset(("v", "t", "v_meas", "seq", "fallbacks", "held"))
+MAX_FALLBACKS = 64  # seqs one Observe may report as not applied, and pairs as held (docs/wire.md)
 _generic_predict_request = message(
     {"t": finite, "seq": count, "v_des": axes},
     {"a_des": nullable(axes), "extra": nullable(extra_vec)},
 )
 _generic_observe = message({"t": finite, "v_meas": axes},
-                           {"seq": nullable(count), "fallbacks": array_of(count, 0, MAX_FALLBACKS)})
+                           {"seq": nullable(count), "fallbacks": array_of(count, 0, MAX_FALLBACKS),
+                            "held": array_of(array_of(count, 2, 2), 0, MAX_FALLBACKS)})
 
 
 def _fast_vector(v: Any, lo: int) -> bool:
@@ -295,6 +296,16 @@ def _fast_counts(v: Any) -> bool:
         return False
     for x in v:
         if not is_count(x):
+            return False
+    return True
+
+
+def _fast_pairs(v: Any) -> bool:
+    """True if v is a list of at most MAX_FALLBACKS [count, count] pairs."""
+    if type(v) is not list or len(v) > MAX_FALLBACKS:
+        return False
+    for x in v:
+        if type(x) is not list or len(x) != 2 or not is_count(x[0]) or not is_count(x[1]):
             return False
     return True
 
@@ -324,6 +335,7 @@ def check_observe(m: Any) -> None:
         and _fast_vector(m.get("v_meas"), 1)
         and ((s := m.get("seq")) is None or is_count(s))
         and ((f := m.get("fallbacks", _MISSING)) is _MISSING or _fast_counts(f))
+        and ((h := m.get("held", _MISSING)) is _MISSING or _fast_pairs(h))
     ):
         return
     _generic_observe(m)

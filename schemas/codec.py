@@ -61,6 +61,7 @@ class Observe(TypedDict, total=False):
     v_meas: list[float]
     seq: int | None
     fallbacks: list[int]
+    held: list[list[int]]
 
 
 class ErrorReply(TypedDict, total=False):
@@ -224,19 +225,22 @@ def encode_predict_reply(seq: int, t: float, delta_v: list[float], v_cmd: list[f
 
 
 def observe(t: float, v_meas: Sequence[float], seq: int | None = None,
-            fallbacks: Sequence[int] | None = None) -> Observe:
-    """``fallbacks``: seqs whose answer the robot did not get (docs/wire.md, "The applied Δv")."""
+            fallbacks: Sequence[int] | None = None, held: Sequence[Sequence[int]] | None = None) -> Observe:
+    """``fallbacks``: seqs whose answer the robot did not get (it got v_des); ``held``: (seq,
+    from_seq) pairs, the robot got the Δv answered for from_seq instead (docs/wire.md, "The applied Δv")."""
     msg: Observe = {"v": VERSION, "t": float(t), "v_meas": _floats(v_meas)}
     if seq is not None:
         msg["seq"] = int(seq)
     if fallbacks:
         msg["fallbacks"] = [int(s) for s in fallbacks]
+    if held:
+        msg["held"] = [[int(s), int(f)] for s, f in held]
     return msg
 
 
 def encode_observe(t: float, v_meas: Sequence[float], seq: int | None = None,
-                   fallbacks: Sequence[int] | None = None) -> bytes:
-    return encode(observe(t, v_meas, seq, fallbacks))  # type: ignore[arg-type]
+                   fallbacks: Sequence[int] | None = None, held: Sequence[Sequence[int]] | None = None) -> bytes:
+    return encode(observe(t, v_meas, seq, fallbacks, held))  # type: ignore[arg-type]
 
 
 def error_reply(code: str, message: str, seq: int | None = None) -> ErrorReply:

@@ -54,7 +54,8 @@ class Pairer:
         self.counts = PairingCounts()
         self.unpaired = 0  # observes that gave no sample, every reason together
         self._held: deque[dict[str, Any]] = deque()
-        self._fallback_wait: dict[int, int] = {}  # seq -> commands still to wait for it
+        # seq -> (commands still to wait for it, the seq whose Δv it got instead or None: v_des)
+        self._fallback_wait: dict[int, tuple[int, int | None]] = {}
         self._obs_t: float | None = None  # newest observe stamp (clock-step check)
         self._epoch: float | None = None  # first command stamp after a detected step or gap
         self._zero = (0.0,) * n_axes
@@ -87,8 +88,9 @@ class Pairer:
         elif self._epoch is None:
             self._epoch = t
         if self._fallback_wait:
-            if self._fallback_wait.pop(seq, None) is not None:
-                delta_v = self._zero
+            notice = self._fallback_wait.pop(seq, None)
+            if notice is not None:
+                delta_v = self._zero if notice[1] is None else self._delta_v_of(notice[1])
                 self.counts.fallbacks += 1
             self._age_fallbacks()
         hist.add_values(t, seq, state, delta_v)
@@ -105,30 +107,39 @@ class Pairer:
 
     def _age_fallbacks(self) -> None:
         for s in list(self._fallback_wait):
-            left = self._fallback_wait[s] - 1
-            if left <= 0:
+            left, source = self._fallback_wait[s]
+            if left <= 1:
                 del self._fallback_wait[s]
             else:
-                self._fallback_wait[s] = left
+                self._fallback_wait[s] = (left - 1, source)
 
-    def mark_fallbacks(self, seqs: list[int]) -> None:
-        """The client used v_des unchanged for these seqs: their applied Δv is zero."""
+    def _delta_v_of(self, seq: int) -> Any:
+        """The Δv answered for ``seq`` (a held fallback got it); zero if that command is gone."""
+        j = self.history.find_seq(seq, depth=4 * FALLBACK_WAIT)
+        return self._zero if j is None else self.history.command(j).delta_v
+
+    def mark_fallbacks(self, seqs: list[int], held: list[list[int]] | None = None) -> None:
+        """The client used v_des unchanged for ``seqs``, and v_des plus the Δv answered for
+        ``from_seq`` for each (seq, from_seq) of ``held``: their applied Δv."""
         hist = self.history
-        for s in seqs:
+        notices: list[tuple[int, int | None]] = [(s, None) for s in seqs]
+        if held:
+            notices += [(s, f) for s, f in held]
+        for s, source in notices:
             i = hist.find_seq(s, depth=4 * FALLBACK_WAIT)
             if i is not None:
-                hist.set_delta_v(i, self._zero)
+                hist.set_delta_v(i, self._zero if source is None else self._delta_v_of(source))
                 self.counts.fallbacks += 1
             elif len(self._fallback_wait) < 4 * FALLBACK_WAIT:  # its command has not arrived yet
-                self._fallback_wait[s] = FALLBACK_WAIT
+                self._fallback_wait[s] = (FALLBACK_WAIT, source)
 
     # ------------------------------------------------------------------ observes
     def observe(self, obs: dict[str, Any]) -> Command | None:
         """The command this measurement labels (its delta_v: the one applied), after applying the
         observe's fallback notices; None when there is none (yet: it may be held)."""
-        fb = obs.get("fallbacks")
-        if fb:
-            self.mark_fallbacks(fb)
+        fb, held = obs.get("fallbacks"), obs.get("held")
+        if fb or held:
+            self.mark_fallbacks(fb or [], held)
         t = obs["t"]
         last = self._obs_t
         if last is not None and t < last - CLOCK_STEP:

@@ -102,19 +102,24 @@ class NoCompensation:
         pass
 
 
+HOLD = 0.1  # s: how long a timed-out predict keeps the last Δv, as the Python client's default
+
+
 class LocalCompensation:
     """The compensator in-process, paired by the sender's stamps like the server does.
 
     ``fallback_p``: share of predicts whose answer the simulated client does not get in time (a
-    timeout): the robot receives v_des unchanged, as with the real client. ``report_fallbacks``:
-    the client tells the pairer so (today's client does, docs/wire.md); False is a client of the
-    old contract, whose fallbacks are learned as if the answered Δv had been applied.
+    timeout). As with the real client (clients/client.py), the robot then keeps the Δv of the last
+    answer it got, for at most ``hold`` seconds of stamps and not while v_des is zero, and receives
+    v_des unchanged otherwise (``hold = 0``: always). ``report_fallbacks``: the client tells the
+    pairer what the robot got (docs/wire.md, "The applied Δv"); False is a client of the old
+    contract, whose fallbacks are learned as if the answered Δv had been applied.
     ``tau_auto``: pairing follows the measured delay (service/delay.py), starting from ``tau``.
     """
 
     def __init__(self, compensator: Compensator, tau: float, tolerance: float, history: int = 4096, *,
                  fallback_p: float = 0.0, report_fallbacks: bool = True, tau_auto: bool = False,
-                 rng: np.random.Generator | None = None, fallback_burst: int = 1) -> None:
+                 rng: np.random.Generator | None = None, fallback_burst: int = 1, hold: float = HOLD) -> None:
         self.compensator = compensator
         self.tolerance = tolerance
         self.pairer = Pairer(tau=tau, tolerance=tolerance, capacity=history, n_axes=compensator.settings.n_axes,
@@ -124,6 +129,9 @@ class LocalCompensation:
         self.fallback_burst = int(fallback_burst)  # ticks one timeout episode lasts (a server stall)
         self._burst_left = 0
         self.report_fallbacks = report_fallbacks
+        self.hold = float(hold)
+        self._last: tuple[int, float, np.ndarray] | None = None  # (seq, t, Δv) of the last answer used
+        self._held: list[list[int]] = []
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self._not_applied: list[int] = []
         self.learned: list[tuple[int, int]] = []  # (command seq, observe number) of every sample learned
@@ -166,9 +174,15 @@ class LocalCompensation:
         self._predicts += 1
         self._learn(self.pairer.command(t, self._seq, pred.state, pred.delta_v))  # early observes released
         if self.fallback_p and self._fell_back():
-            self._fallbacks += 1  # answered and remembered, but too late: the robot gets v_des
-            self._not_applied.append(self._seq)
-            return np.array(v_des, dtype=float)
+            self._fallbacks += 1  # answered and remembered, but too late
+            v = np.array(v_des, dtype=float)
+            last = self._last
+            if last is not None and self.hold and 0.0 <= t - last[1] <= self.hold and v.any():
+                self._held.append([self._seq, last[0]])  # the robot keeps the last Δv it got
+                return v + last[2]
+            self._not_applied.append(self._seq)  # the robot gets v_des
+            return v
+        self._last = (self._seq, t, pred.delta_v)
         return pred.v_cmd
 
     def _fell_back(self) -> bool:
@@ -189,9 +203,13 @@ class LocalCompensation:
     def observe(self, t: float, v_meas: np.ndarray) -> None:
         self._observes += 1
         obs: dict = {"t": t, "v_meas": v_meas.tolist(), "i": self._observes}  # "i": ours, the pairer ignores it
-        if self._not_applied and self.report_fallbacks:
-            obs["fallbacks"] = self._not_applied
+        if self.report_fallbacks:
+            if self._not_applied:
+                obs["fallbacks"] = self._not_applied
+            if self._held:
+                obs["held"] = self._held
         self._not_applied = []
+        self._held = []
         before, tau = self.pairer.unpaired, self.pairer.tau
         cmd = self.pairer.observe(obs)
         if cmd is not None:

@@ -108,6 +108,24 @@ def test_fallback_notices_set_the_applied_delta_v_to_zero() -> None:
     assert p.counts.fallbacks == 2
 
 
+def test_held_notices_label_with_the_delta_v_the_robot_kept() -> None:
+    """(seq, from_seq): the robot got the Δv answered for from_seq; a notice that comes before its
+    command waits for it."""
+    p = _pairer()
+    for j in range(10):
+        p.command(50.0 + j * DT, j, _state(j), (0.01 * j,) * 3)
+    p.observe(_obs(50.0 + 0.5, held=[[4, 2], [11, 9]]))  # 11 has not reached the server yet
+    for j in range(10, 15):
+        p.command(50.0 + j * DT, j, _state(j), (0.01 * j,) * 3)
+    a = p.observe(_obs(50.0 + 4 * DT + TAU))
+    b = p.observe(_obs(50.0 + 11 * DT + TAU))
+    c = p.observe(_obs(50.0 + 12 * DT + TAU))
+    assert a.seq == 4 and a.delta_v == (0.02,) * 3
+    assert b.seq == 11 and b.delta_v == (0.09,) * 3
+    assert c.seq == 12 and c.delta_v == (0.12,) * 3
+    assert p.counts.fallbacks == 2
+
+
 @pytest.mark.parametrize("step", [1.0, -1.0])
 def test_a_clock_step_learns_nothing_across_it_and_pairing_resumes(step: float) -> None:
     """A 100 Hz stream (predict, then the measurement of the command τ earlier) whose clock steps

@@ -1,8 +1,9 @@
 """The learning signal end to end (docs/wire.md): a real client against a real in-process server
-over Zenoh whose predict replies are dropped 30 % of the time. The client reports its fallbacks and
-the server labels those commands with the Δv the robot really got, so the model converges to the
-one learned without timeouts; a client of the old contract (no fallback notices) does not. The
-recorded log replays to the live model bit for bit. Plus `ffcomp experiment signal --quick`."""
+over Zenoh whose predict replies are dropped 30 % of the time. The robot keeps the last Δv it got,
+the client reports what it got, and the server labels those commands with it, so the model converges
+to the one learned without timeouts; a client of the old contract (v_des, no notices) does not. The
+recorded log replays to the live model bit for bit. The delay estimate on the SSL simulator, and
+`ffcomp experiment signal --quick`."""
 from __future__ import annotations
 
 import json
@@ -21,6 +22,7 @@ from ffcomp.service import replay as replay_mod
 from ffcomp.service.config import parse_fleet
 from ffcomp.service.persistence import Persistence, PersistenceOptions
 from ffcomp.service.server import Server
+from test_client import echo, fake_factory, wait_until  # noqa: F401  (fake_factory: a fixture)
 from test_recorder_support import state_bytes
 
 FLEET = Path(__file__).parent / "data" / "fleets" / "test_fleet.toml"
@@ -77,16 +79,25 @@ def _run(tmp: Path, robot: str, drop_p: float, report: bool) -> tuple[np.ndarray
     persist.attach(server)
     server.start()
     try:
-        with CompensationClient(f"tcp/127.0.0.1:{port}", timeout=0.2, backoff_after=0) as client:
+        # a client of the old contract sends v_des on a timeout and no notices
+        with CompensationClient(f"tcp/127.0.0.1:{port}", timeout=0.2, backoff_after=0,
+                                hold=0.1 if report else 0.0) as client:
             assert client.wait_for_server(10.0)
             bot = client.robot(robot)
             raw_put = client.session.declare_publisher(keys.observe_key(robot))
             sent: list[np.ndarray] = []
             fallbacks = 0
+            last: Any = None  # the last reply used
             for k in range(STEPS):
                 t = 10.0 + 0.01 * k
                 r = bot.predict(_v_des(k), a_des=[0.0, 0.0, 0.0], t=t)
                 fallbacks += r.fallback
+                if not r.fallback:
+                    last = r
+                elif report and last is not None and t - last.t <= 0.1:  # the robot keeps the last Δv
+                    assert np.array_equal(r.delta_v, last.delta_v) and np.allclose(r.v_cmd, _v_des(k) + last.delta_v)
+                else:
+                    assert not r.delta_v.any() and np.array_equal(r.v_cmd, _v_des(k))
                 sent.append(r.v_cmd)
                 if k >= DELAY:
                     v_meas = GAIN * sent[k - DELAY] + OFFSET
@@ -140,8 +151,7 @@ def test_experiment_signal_quick(tmp_path: Path) -> None:
     assert cli.main(["signal", "--quick", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "signal.json").read_text())
     assert set(res) >= {"timeouts", "delay", "clock", "targets", "plan"}
-    assert set(res["timeouts"]["runs"]) == {"no_timeouts", "reported", "old_client", "reported_bursts",
-                                            "old_client_bursts"}
+    assert set(res["timeouts"]["runs"]) == {"no_timeouts", *(c + s for c in signal.CLIENTS for s in ("", "_bursts"))}
     assert set(res["delay"]) == {"130ms", "70ms"} and set(res["clock"]["runs"]) == {"no_step", "+1s", "-1s"}
     assert res["timeouts"]["runs"]["reported"]["fallbacks"] > 0
     # the verdicts are computed from the runs: recomputing them gives the same, changing a run changes them
@@ -153,6 +163,10 @@ def test_experiment_signal_quick(tmp_path: Path) -> None:
     res["timeouts"]["rel_reported"] = 0.0
     assert signal.targets(res)["timeouts_within_5pct"]["met"] is True
     assert (tmp_path / "signal.md").read_text().startswith("## Learning signal")
+    from ffcomp.clients.client import DEFAULT_HOLD
+    from ffcomp.sim.ai import HOLD
+
+    assert HOLD == DEFAULT_HOLD  # the simulated client holds like the real one
 
 
 @pytest.mark.parametrize("true_delay", [0.13, 0.07])
@@ -216,3 +230,27 @@ def test_the_client_reports_its_fallbacks_with_the_next_observe_single_and_batch
         codec.decode_observe(codec.encode(m))  # valid Observe messages
     assert batches[0]["fb-2"]["fallbacks"] == [0] and batches[0]["fb-3"]["fallbacks"] == [0]
     assert "fallbacks" not in batches[1]["fb-2"]
+
+
+def test_a_lost_reply_keeps_the_last_delta_v_for_a_while_and_says_so(fake_factory) -> None:
+    """Replies 2-5 are lost. 2 and 3 (within ``hold`` of reply 1's stamp) keep its Δv; 4 (v_des all
+    zero: no creep at standstill) and 5 (0.19 s after it) send v_des. The next observe says which."""
+
+    def some(req: dict, query: Any) -> None:
+        if req["seq"] in (0, 1):
+            echo(req, query, delta=0.1 * (req["seq"] + 1))
+
+    fake, client = fake_factory(some, timeout=0.2, backoff_after=0)
+    bot = client.robot("r1")
+    stamps = [10.0, 10.01, 10.02, 10.03, 10.04, 10.2]
+    v = [[0.5, 0.0, -1.0]] * 4 + [[0.0, 0.0, 0.0], [0.5, 0.0, -1.0]]
+    r = [bot.predict(x, t=t) for x, t in zip(v, stamps)]
+    assert not r[1].fallback and np.allclose(r[1].delta_v, 0.2)
+    for held in r[2:4]:
+        assert held.fallback and held.reason in ("timeout", "no_server")
+        assert np.allclose(held.delta_v, 0.2) and np.allclose(held.v_cmd, np.array(v[2]) + 0.2)
+    for plain, x in zip(r[4:], v[4:]):
+        assert plain.fallback and not plain.delta_v.any() and np.array_equal(plain.v_cmd, x)
+    assert bot.observe([0.0, 0.0, 0.0], t=10.3)
+    assert wait_until(lambda: len(fake.observes) == 1)
+    assert fake.observes[0]["held"] == [[2, 1], [3, 1]] and fake.observes[0]["fallbacks"] == [4, 5]

@@ -2,9 +2,10 @@
 
 Three questions, each on the circle with the tracking experiment's wheel disturbance and LWPR:
 
-* timeouts — 30 % of the predicts answered too late (the robot got v_des unchanged). Trained with
-  them, then scored frozen without them: the compensation learned by a client that reports its
-  fallbacks (docs/wire.md, "The applied Δv") against one that does not (today's labels);
+* timeouts — 30 % of the predicts answered too late. Trained with them, then scored frozen without
+  them: the client as shipped (the robot keeps the last Δv it got and the client reports it,
+  docs/wire.md, "The applied Δv"), the previous client (the robot got v_des, reported), and a client
+  of the old contract (v_des, nothing reported: labelled as if the answered Δv had been applied);
 * delay — the true delay 130 ms (and 70 ms) with τ configured at 100 ms: fixed, ``tau = "auto"``
   and, as the reference, τ configured right; when "auto" settles and what tracking costs;
 * clock — the sender's clock steps by +1 s or −1 s in the middle of a learning iteration: how many
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ffcomp.service.config import RobotClass
-from ffcomp.sim.ai import LocalCompensation
+from ffcomp.sim.ai import HOLD, LocalCompensation
 from ffcomp.sim.experiments.common import Options, drive, md_table, write_json
 from ffcomp.sim.metrics import omni_metrics
 from ffcomp.sim.omni import TRACKING_DISTURBANCE
@@ -43,6 +44,13 @@ SETTLE_BAND = 0.01  # s: "auto" must end up this close to the true delay
 SETTLE_WITHIN = 30.0  # s of driving
 TOL_TIMEOUT, TOL_DELAY, TOL_CLOCK = 0.05, 0.10, 0.10  # relative RMSE targets
 
+
+#: the clients of the timeout runs: as shipped, the previous one, one of the old contract
+CLIENTS: dict[str, dict[str, Any]] = {
+    "reported": {},
+    "reported_zero": {"hold": 0.0},
+    "old_client": {"hold": 0.0, "report_fallbacks": False},
+}
 
 EXPERIMENT_ID = 14  # the seed streams of this experiment (common.EXPERIMENT_IDS holds the paper's)
 
@@ -66,6 +74,7 @@ class SignalBackend(Backend):
     fallback_p: float = 0.0
     report_fallbacks: bool = True
     fallback_burst: int = 1
+    hold: float = HOLD
     seed: Any = 0
     made: list[LocalCompensation] = field(default_factory=list)
 
@@ -75,7 +84,8 @@ class SignalBackend(Backend):
         """The robot class as shipped, with this case's τ (configured or auto) and link."""
         lc = LocalCompensation(cls.make_compensator(), self.tau, cls.tolerance, fallback_p=self.fallback_p,
                                report_fallbacks=self.report_fallbacks, tau_auto=self.tau_auto,
-                               rng=np.random.default_rng(self.seed), fallback_burst=self.fallback_burst)
+                               rng=np.random.default_rng(self.seed), fallback_burst=self.fallback_burst,
+                               hold=self.hold)
         self.made.append(lc)
         return lc
 
@@ -190,20 +200,15 @@ def _settle(changes: list[tuple[float, float]], true_tau: float) -> float | None
 def run(opts: Options) -> dict[str, Any]:
     p = plan(opts)
     n_it = p["learn"] + p["frozen"]
-    progress = Progress((5 + 3 * len(TRUE_DELAYS) + 1 + len(STEPS)) * n_it, "signal")
+    progress = Progress((1 + 2 * len(CLIENTS) + 3 * len(TRUE_DELAYS) + 1 + len(STEPS)) * n_it, "signal")
     res: dict[str, Any] = {"experiment": "signal", "quick": opts.quick, "seed": opts.seed, "plan": p}
     # ---- timeouts
-    t = {
-        "no_timeouts": _case(opts, p, 1, progress, "timeouts p=0"),
-        "reported": _case(opts, p, 2, progress, "timeouts reported", fallback_p=FALLBACK_P, eval_p0=True),
-        "old_client": _case(opts, p, 3, progress, "timeouts old client", fallback_p=FALLBACK_P,
-                            report_fallbacks=False, eval_p0=True),
-        # the same share of timeouts in episodes of BURST ticks (a stalled server), both clients
-        "reported_bursts": _case(opts, p, 4, progress, "bursts reported", fallback_p=FALLBACK_P, eval_p0=True,
-                                 fallback_burst=BURST),
-        "old_client_bursts": _case(opts, p, 5, progress, "bursts old client", fallback_p=FALLBACK_P, eval_p0=True,
-                                   fallback_burst=BURST, report_fallbacks=False),
-    }
+    t: dict[str, Any] = {"no_timeouts": _case(opts, p, 1, progress, "timeouts p=0")}
+    # single ticks, then the same share of timeouts in episodes of BURST ticks (a stalled server)
+    for suffix, burst, key in (("", 1, 2), ("_bursts", BURST, 4)):
+        for name, client in CLIENTS.items():
+            t[name + suffix] = _case(opts, p, key, progress, f"timeouts{suffix} {name}", fallback_p=FALLBACK_P,
+                                     eval_p0=True, fallback_burst=burst, **client)
     base = t["no_timeouts"]["eval_rmse_xy"]
     res["timeouts"] = {"fallback_p": FALLBACK_P, "burst": BURST, "runs": t,
                        **{f"rel_{k}": _rel(v["eval_rmse_xy"], base) for k, v in t.items() if k != "no_timeouts"}}
@@ -270,10 +275,11 @@ def markdown(res: dict) -> str:
              f"Circle, LWPR, {res['plan']['learn']} learning + {res['plan']['frozen']} frozen iterations; "
              "RMSE = true velocity error (x, y) of the frozen iterations.", "",
              "### Timeouts (30 % of predicts answered too late; scored frozen without timeouts)", ""]
-    names = {"no_timeouts": "no timeouts", "reported": "single ticks, fallbacks reported (new)",
-             "old_client": "single ticks, old client (today's labels)",
-             "reported_bursts": f"bursts of {BURST} ticks, fallbacks reported (new)",
-             "old_client_bursts": f"bursts of {BURST} ticks, old client (today's labels)"}
+    names = {"no_timeouts": "no timeouts"}
+    for suffix, what in (("", "single ticks"), ("_bursts", f"bursts of {BURST} ticks")):
+        names[f"reported{suffix}"] = f"{what}, last Δv held and reported (as shipped)"
+        names[f"reported_zero{suffix}"] = f"{what}, v_des sent, reported (the previous client)"
+        names[f"old_client{suffix}"] = f"{what}, v_des sent, not reported (old contract)"
     lines.append(md_table(["run", "fallbacks", "RMSE xy (m/s)", "vs no timeouts"], [
         [names[k], v["fallbacks"], v["eval_rmse_xy"],
          "–" if k == "no_timeouts" else f"{100 * res['timeouts'][f'rel_{k}']:+.1f} %"] for k, v in tm.items()
