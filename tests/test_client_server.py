@@ -106,8 +106,11 @@ def _paced_loop(bot, hz: float, seconds: float, on_tick=None) -> tuple[list, lis
         r = bot.predict(v)  # must never raise, whatever the server does
         bot.observe(r.v_cmd)
         durations.append(time.perf_counter() - t_call)
-        if r.fallback:
-            assert r.v_cmd.tolist() == v  # v_des unchanged
+        if r.fallback:  # v_des, or v_des + the last reply's Δv for up to `hold` seconds after it
+            last = next((x for _, x in reversed(results) if not x.fallback), None)
+            if r.delta_v.any():
+                assert last is not None and r.t - last.t <= 0.1 and np.array_equal(r.delta_v, last.delta_v)
+            np.testing.assert_allclose(r.v_cmd, np.array(v) + r.delta_v, rtol=0, atol=1e-12)
         results.append((t_call - start, r))
         k += 1
         next_tick += period
@@ -140,7 +143,9 @@ def test_fallback_when_the_server_is_sigkilled_mid_loop() -> None:
             assert after and all(r.fallback for r in after)
             assert {r.reason for r in after} <= {Fallback.NO_SERVER, Fallback.TIMEOUT, Fallback.BACKOFF}
             assert after[-1].reason == Fallback.NO_SERVER  # the dead server's queryable is gone
-            assert all(r.delta_v.tolist() == [0.0] * 3 for r in after)
+            # the last Δv is held for `hold` (0.1 s) after the last reply, then v_des goes out alone
+            last_reply = max(r.t for r in before if not r.fallback)
+            assert all(r.delta_v.tolist() == [0.0] * 3 for r in after if r.t > last_reply + 0.1)
             # the loop kept its rate: bounded calls, (nearly) every tick done
             assert len(results) >= 0.8 * hz * seconds, len(results)
             assert max(durations) < 0.1, max(durations)

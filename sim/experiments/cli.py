@@ -108,7 +108,11 @@ def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
     dr = drift.run(opts)
     runtimes["drift"] = time.monotonic() - t
     files += drift.write(dr, out)
-    text = results_page.render(tr, tm, mf, rp, runtimes, opts, extra_seeds=extra, dr=dr)
+    t = time.monotonic()
+    sg = signal.run(opts)
+    runtimes["signal"] = time.monotonic() - t
+    files += signal.write(sg, out)
+    text = results_page.render(tr, tm, mf, rp, runtimes, opts, extra_seeds=extra, dr=dr, sg=sg)
     (out / "results.md").write_text(text)
     files.append(out / "results.md")
     files.append(write_json(out / "all.json", {"runtimes_s": runtimes, "quick": opts.quick, "seed": opts.seed,
@@ -120,7 +124,8 @@ def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
         for png in sorted(out.glob("*.png")):
             shutil.copyfile(png, img_dir / png.name)
             files.append(img_dir / png.name)
-        page.write_text(results_page.render(tr, tm, mf, rp, runtimes, opts, image_dir=page.stem, extra_seeds=extra, dr=dr))
+        page.write_text(results_page.render(tr, tm, mf, rp, runtimes, opts, image_dir=page.stem, extra_seeds=extra,
+                                            dr=dr, sg=sg))
         files.append(page)
     return files, text
 

@@ -54,7 +54,7 @@ def _pd_summary(tr: dict, last: int) -> str:
 
 
 def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options, image_dir: str = ".",
-           extra_seeds: list[dict] | None = None, dr: dict | None = None) -> str:
+           extra_seeds: list[dict] | None = None, dr: dict | None = None, sg: dict | None = None) -> str:
     p = tr["plan"]
     last = p["learn"]
     total = sum(runtimes.values())
@@ -254,6 +254,8 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
                "has a fixed 7×7 covariance and 7×3 weights.\n")
     if dr is not None:
         out.append(_drift_text(dr, image_dir))
+    if sg is not None:
+        out.append(signal_text(sg))
     out.append(_no_harm_text({"tracking": tr, "malfunction": mf, "ramp": rp, **({"drift": dr} if dr else {})}))
     out.append(_presets_text(tr, mf, rp))
     return "\n".join(out)
@@ -268,6 +270,20 @@ def _drift_text(dr: dict, image_dir: str) -> str:
             "Keeping pace needs the presets' fast linear residual (an RLS with ≈ 2 s memory stacked on the "
             "learner; `service/compensator.py`); the learners' own forgetting remembers ≈ 100 s.\n\n"
             + body + f"\n![drift]({image_dir}/drift_rmse.png)\n")
+
+
+def signal_text(sg: dict, before: dict | None = None, before_label: str = "before", origin: str = "") -> str:
+    """Section 8 (``ffcomp experiment signal``): the learning signal of docs/wire.md measured;
+    ``before``: an earlier run's JSON to compare the targets with; ``origin``: how the section was
+    made when not by the run the page names."""
+    from ffcomp.sim.experiments import signal
+
+    body = signal.markdown(sg, before, before_label).split("\n", 2)[2]
+    return ("## 8. The learning signal (not in the paper): lost replies, a delay that differs, clocks that jump\n\n"
+            "Issue 14's targets on the SSL robot (circle, LWPR as shipped), from `ffcomp experiment signal`: a "
+            "share of the predicts answered too late, a link whose true delay is not the configured τ, and a "
+            "sender's clock that steps (docs/wire.md, \"The applied Δv\", \"Pairing rules\", \"Delay\").\n\n"
+            + (origin + "\n\n" if origin else "") + body)
 
 
 def _no_harm_text(experiments: dict) -> str:

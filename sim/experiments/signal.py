@@ -269,7 +269,9 @@ def targets(res: dict) -> dict[str, Any]:
     return out
 
 
-def markdown(res: dict) -> str:
+def markdown(res: dict, before: dict | None = None, before_label: str = "before") -> str:
+    """The tables of one run; with ``before`` (the JSON of an earlier run, e.g. of an earlier
+    commit) also the targets' values side by side."""
     tm = res["timeouts"]["runs"]
     lines = [f"## Learning signal (issue 14){' — quick' if res['quick'] else ''}", "",
              f"Circle, LWPR, {res['plan']['learn']} learning + {res['plan']['frozen']} frozen iterations; "
@@ -307,6 +309,12 @@ def markdown(res: dict) -> str:
     lines.append(md_table(["target", "value", "limit", "met"],
                           [[k, v["value"], v["limit"], "yes" if v["met"] else "NO"] for k, v in res["targets"].items()],
                           digits=4))
+    if before is not None:
+        lines += ["", f"### Against {before_label}", ""]
+        old = before.get("targets", {})
+        lines.append(md_table(["target", before_label, "met", "now", "met"], [
+            [k, old[k]["value"] if k in old else None, ("yes" if old[k]["met"] else "NO") if k in old else "–",
+             v["value"], "yes" if v["met"] else "NO"] for k, v in res["targets"].items()], digits=4))
     return "\n".join(lines) + "\n"
 
 
