@@ -44,7 +44,7 @@ def test_all_quick_end_to_end(tmp_path):
     page = tmp_path / "docs" / "results.md"
     assert ffcomp(["experiment", "all", "--quick", "--out", str(tmp_path / "all"), "--page", str(page)]) == 0
     out = tmp_path / "all"
-    for name in ("tracking", "timing", "malfunction", "ramp", "drift"):
+    for name in ("tracking", "timing", "malfunction", "ramp", "drift", "signal"):
         data = json.loads((out / f"{name}.json").read_text())
         assert data["experiment"] == name and data["quick"] is True
         assert (out / f"{name}.md").read_text().startswith("## ")
@@ -54,7 +54,8 @@ def test_all_quick_end_to_end(tmp_path):
                            "drift_rmse.png"])
     assert all(_is_png(out / p) for p in pngs)
     text = page.read_text()
-    for claim in ("## 1.", "## 2.", "## 3.", "## 4.", "## 5.", "## 6.", "## 7.", "## Do no harm", "## The presets"):
+    for claim in ("## 1.", "## 2.", "## 3.", "## 4.", "## 5.", "## 6.", "## 7.", "## 8.", "## Do no harm",
+                  "## The presets"):
         assert claim in text
     assert "reproduce" in text
     # the page's images are copied next to it and linked relatively

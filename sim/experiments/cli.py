@@ -112,7 +112,7 @@ def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
     sg = signal.run(opts)
     runtimes["signal"] = time.monotonic() - t
     files += signal.write(sg, out)
-    text = results_page.render(tr, tm, mf, rp, runtimes, opts, extra_seeds=extra, dr=dr, sg=sg)
+    text = results_page.render(tr, tm, mf, rp, runtimes, opts, extra_seeds=extra, dr=dr, learning_signal=sg)
     (out / "results.md").write_text(text)
     files.append(out / "results.md")
     files.append(write_json(out / "all.json", {"runtimes_s": runtimes, "quick": opts.quick, "seed": opts.seed,
@@ -125,7 +125,7 @@ def run_all(opts: Options, page: Path | None) -> tuple[list[Path], str]:
             shutil.copyfile(png, img_dir / png.name)
             files.append(img_dir / png.name)
         page.write_text(results_page.render(tr, tm, mf, rp, runtimes, opts, image_dir=page.stem, extra_seeds=extra,
-                                            dr=dr, sg=sg))
+                                            dr=dr, learning_signal=sg))
         files.append(page)
     return files, text
 

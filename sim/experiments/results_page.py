@@ -54,7 +54,8 @@ def _pd_summary(tr: dict, last: int) -> str:
 
 
 def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options, image_dir: str = ".",
-           extra_seeds: list[dict] | None = None, dr: dict | None = None, sg: dict | None = None) -> str:
+           extra_seeds: list[dict] | None = None, dr: dict | None = None,
+           learning_signal: dict | None = None) -> str:
     p = tr["plan"]
     last = p["learn"]
     total = sum(runtimes.values())
@@ -254,8 +255,8 @@ def render(tr: dict, tm: dict, mf: dict, rp: dict, runtimes: dict, opts: Options
                "has a fixed 7×7 covariance and 7×3 weights.\n")
     if dr is not None:
         out.append(_drift_text(dr, image_dir))
-    if sg is not None:
-        out.append(signal_text(sg))
+    if learning_signal is not None:
+        out.append(signal_text(learning_signal))
     out.append(_no_harm_text({"tracking": tr, "malfunction": mf, "ramp": rp, **({"drift": dr} if dr else {})}))
     out.append(_presets_text(tr, mf, rp))
     return "\n".join(out)
