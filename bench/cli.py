@@ -1,4 +1,4 @@
-"""`ffcomp bench {learners,service} [--quick] [--json FILE]`."""
+"""`ffcomp bench {learners,service,soak,failover,shards} [--quick] [--json FILE]`."""
 from __future__ import annotations
 
 import importlib
@@ -8,6 +8,7 @@ BENCHES = {
     "learners": "ffcomp.bench.learners:main",
     "service": "ffcomp.bench.service:main",
     "soak": "ffcomp.bench.soak:main",
+    "failover": "ffcomp.bench.failover:main",
 }
 
 

@@ -563,6 +563,19 @@ def server_stats(client: Any) -> dict[str, Any] | None:
     return None
 
 
+def server_stats_of(client: Any, server_id: str) -> dict[str, Any] | None:
+    """Server ``server_id``'s stats (``<prefix>/server/<id>/stats``); None if it does not answer."""
+    from ffcomp.schemas import codec
+
+    try:
+        for reply in client.session.get(f"{client.prefix}/server/{server_id}/stats", timeout=2.0):
+            if reply.ok is not None:
+                return codec.decode_json(None, reply.ok.payload.to_bytes())
+    except Exception:  # diagnostics only
+        return None
+    return None
+
+
 def _handler_brief(stats: dict[str, Any] | None) -> dict[str, Any] | None:
     if not stats:
         return None
@@ -979,10 +992,15 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     res = run(args.quick, args.server_arg, contended=args.contended)
     print_report(res)
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")
-        print(f"\nwrote {args.json}")
+    write_json(args.json, res)
     return 0
+
+
+def write_json(path: str | None, res: dict[str, Any]) -> None:
+    """A bench's results as JSON in ``path`` (nothing if None), and a line saying so."""
+    if path:
+        Path(path).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")
+        print(f"\nwrote {path}")
 
 
 if __name__ == "__main__":

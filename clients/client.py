@@ -205,6 +205,32 @@ def _read_reply(handler: Any, sent: float, timeout: float, client: "Compensation
     return reply.ok.payload.to_bytes(), rtt
 
 
+def _read_batch_replies(handler: Any, sent: float, client: "CompensationClient",
+                        wanted: set[str]) -> tuple[dict[str, tuple[Any, float]], _Miss]:
+    """Gather a batch query's replies: every server answers the robots it owns, in one reply each.
+
+    Returns ({robot: (reply item, rtt)} for the robots answered in time, and why the others were not:
+    the end of the query with robots unanswered is NO_SERVER, nobody owns them)."""
+    answers: dict[str, tuple[Any, float]] = {}
+    miss = _Miss(Fallback.NO_SERVER, "no server owns this robot")
+    while len(answers) < len(wanted):
+        got = _read_reply(handler, sent, client.timeout, client, "the batch predict key")
+        if isinstance(got, _Miss):
+            if got.reason != Fallback.NO_SERVER or not answers:
+                miss = got
+            break
+        payload, rtt = got
+        try:
+            part = codec.decode_predict_batch_reply(payload)
+        except MessageError as err:  # one server's reply: the others may still answer their robots
+            miss = _Miss(Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt)
+            continue
+        for robot, item in part.items():
+            if robot in wanted and robot not in answers:
+                answers[robot] = (item, rtt)
+    return answers, miss
+
+
 def _observe_payload(v_meas: Any, t: Any, seq: Any, fallbacks: Any = None) -> bytes:
     """An Observe's bytes from caller input; ValueError/TypeError when it is not valid."""
     t = float(t)
@@ -590,20 +616,17 @@ class CompensationClient:
             querier = self._batch_entities()[0]
             sent = time.perf_counter()
             handler = querier.get(payload=codec.encode_predict_batch_request(payloads), encoding=_ENC_MSGPACK)
-            got = _read_reply(handler, sent, self.timeout, self, "the batch predict key")
-            if isinstance(got, _Miss):
-                return every(got)
-            payload, rtt = got
-            try:
-                answers = codec.decode_predict_batch_reply(payload)
-            except MessageError as err:
-                return every(_Miss(Fallback.BAD_REPLY, f"{err.code}: {err.message}", rtt))
+            answers, miss = _read_batch_replies(handler, sent, self, {b.robot_id for b, *_ in items})
+            if not answers and miss.reason != Fallback.NO_SERVER:
+                return every(miss)
             out: dict[str, PredictResult] = {}
             for bot, seq, t, v in items:
-                item = answers.get(bot.robot_id)
+                got = answers.get(bot.robot_id)
+                if got is None:  # no server owns this robot (or its owner was late, or refused the batch)
+                    out[bot.robot_id] = bot._missed(seq, t, v, miss)
+                    continue
+                item, rtt = got
                 try:
-                    if item is None:
-                        raise MessageError("bad_field", f"the batch reply has no answer for robot {bot.robot_id}")
                     ok, msg = codec.check_reply_item(bot.robot_id, item)
                 except MessageError as err:
                     out[bot.robot_id] = bot._fallback(seq, t, v, Fallback.BAD_REPLY, f"{err.code}: {err.message}",
@@ -662,8 +685,12 @@ class CompensationClient:
         return ents
 
     def _declare_querier(self, key: str) -> Any:
-        """A predict querier: the QoS of every predict, per robot or batched."""
+        """A predict querier: the QoS of every predict, per robot or batched. Target ALL: servers
+        that share a fleet all see the query and only a robot's owner answers it; consolidation
+        NONE hands each reply over as it comes (LATEST would hold it until every server is done)."""
         return self.session.declare_querier(key, timeout=self.timeout, express=self.express,
+                                            target=zenoh.QueryTarget.ALL,
+                                            consolidation=zenoh.ConsolidationMode.NONE,
                                             priority=zenoh.Priority.INTERACTIVE_HIGH,
                                             congestion_control=zenoh.CongestionControl.DROP)
 
@@ -749,15 +776,13 @@ class CompensationClient:
     def _query_one(self, key: str, timeout: float | None) -> dict[str, Any]:
         return codec.decode_json(None, self._query(key, timeout)[0])
 
-    def _query(self, key: str, timeout: float | None, target: Any = None) -> list[bytes]:
+    def _query(self, key: str, timeout: float | None, target: Any = zenoh.QueryTarget.ALL) -> list[bytes]:
+        """Every server sees the query (target ALL): the one that owns the robot answers."""
         if self._closed:
             raise ClientConfigError("client is closed")
         wait = self.admin_timeout if timeout is None else timeout
-        kwargs = {"timeout": wait}
-        if target is not None:
-            kwargs["target"] = target
         payloads: list[bytes] = []
-        for reply in self.session.get(key, **kwargs):
+        for reply in self.session.get(key, timeout=wait, target=target):
             if reply.ok is not None:
                 payloads.append(reply.ok.payload.to_bytes())
                 continue

@@ -399,7 +399,8 @@ VALIDATORS: dict[str, Callable[[Any], None]] = {
                 "model_size": count, "frozen": boolean, "error_rms": error_rms,
             })),
         },
-        {"total": count, "offset": count, "limit": count},
+        {"total": count, "offset": count, "limit": count, "servers": array_of(robot_id, 0, 1024),
+         "conflicts": array_of(robot_id, 0, 1024)},
     ),
     "sample": message(
         {

@@ -10,7 +10,10 @@
                                                    offset, limit page it (<prefix>/fleet?offset=200;limit=100)
     <prefix>/batch/predict             queryable   PredictBatchRequest -> PredictBatchReply | ErrorReply
     <prefix>/batch/observe             subscriber  ObserveBatch
-    <prefix>/server/<server-id>        liveliness token
+    <prefix>/server/<server-id>        liveliness token: a server is up (and shares the fleet)
+    <prefix>/owner/<id>/<server-id>    liveliness token: that server owns (serves and learns) robot <id>
+    <prefix>/robot/<id>/model          publisher + queryable   the owner's latest model of the robot
+                                                   (ModelRecord; servers keep and answer the latest)
 """
 from __future__ import annotations
 
@@ -97,6 +100,14 @@ def server_token_key(server_id: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/server/{check_server_id(server_id)}"
 
 
+def owner_token_key(robot: str, server_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/owner/{check_robot_id(robot)}/{check_server_id(server_id)}"
+
+
+def model_key(robot: str, prefix: str = DEFAULT_PREFIX) -> str:
+    return robot_key(robot, "model", prefix)
+
+
 # --------------------------------------------------------------------------- wildcards (server side)
 def predict_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/robot/*/predict"
@@ -119,6 +130,23 @@ def server_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/server/*"
 
 
+def owner_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/owner/*/*"
+
+
+def model_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/robot/*/model"
+
+
+def split_owner_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
+    """``"<prefix>/owner/<robot>/<server>"`` -> ``(robot, server)``; ValueError if it is not one."""
+    head = f"{prefix}/owner/"
+    robot, _, server = key[len(head):].partition("/") if key.startswith(head) else ("", "", "")
+    if not (is_robot_id(robot) and is_robot_id(server)):
+        raise ValueError(f"key {key!r:.120} is not {head}<robot>/<server>")
+    return robot, server
+
+
 # --------------------------------------------------------------------------- parsing
 def split_robot_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
     """``"<prefix>/robot/<id>/<rest>"`` -> ``(id, rest)``; the id is checked (bad_robot_id).
@@ -139,6 +167,7 @@ __all__ = [
     "DEFAULT_PREFIX", "ROBOT_ID_PATTERN", "ADMIN_OPS", "ENC_MSGPACK", "ENC_JSON",
     "is_robot_id", "check_robot_id", "check_prefix", "check_server_id",
     "robot_key", "predict_key", "observe_key", "errors_key", "global_errors_key", "admin_key", "fleet_key", "server_token_key",
+    "owner_token_key", "model_key", "owner_wildcard", "model_wildcard", "split_owner_key",
     "batch_predict_key", "batch_observe_key",
     "predict_wildcard", "observe_wildcard", "admin_wildcard", "errors_wildcard", "server_wildcard",
     "split_robot_key",

@@ -162,6 +162,7 @@ class Persistence:
         shutdown, start periodic snapshots. Returns the recovery summary."""
         summary = self.restore(server.fleet.install)
         server.on_robot_created.append(self.robot_created)
+        server.on_robot_adopted.append(self.robot_adopted)
         server.on_stop.append(self.on_stop)
         self.start_periodic(server.fleet.slots)
         return summary
@@ -174,6 +175,10 @@ class Persistence:
     # ------------------------------------------------------------------------ robot life
     def robot_created(self, slot: Any) -> None:
         self._record_config(slot, restored=False)
+
+    def robot_adopted(self, slot: Any) -> None:
+        """Taken over with another server's model (service/ownership.py): its log here starts at that n."""
+        self._record_config(slot, restored=True, note={"adopted": True})
 
     def _record_config(self, slot: Any, *, restored: bool, note: dict[str, Any] | None = None) -> None:
         pub = slot.published

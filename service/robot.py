@@ -389,6 +389,14 @@ class Fleet:
             self._robots = robots
             return slot
 
+    def remove(self, robot: str) -> RobotSlot | None:
+        """Forget ``robot`` (another server owns it now); the removed slot, or None."""
+        with self._lock:
+            robots = dict(self._robots)
+            slot = robots.pop(robot, None)
+            self._robots = robots
+            return slot
+
     def slots(self) -> list[RobotSlot]:
         return list(self._robots.values())
 

@@ -26,6 +26,7 @@ from ffcomp.schemas.codec import (check_observe_item, check_predict_request_item
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.config import FleetConfig
 from ffcomp.service.hooks import NullRecorder, Recorder, SnapshotHook
+from ffcomp.service.ownership import Ownership
 from ffcomp.service.robot import Fleet, RobotSlot, check_observe, jsonable, state_from
 from ffcomp.service.timing import GcPauses, Tally
 from ffcomp.service.worker import LearningWorker
@@ -89,6 +90,7 @@ class Server:
         self.snapshot_hook = snapshot_hook
         self.on_stop: list[Callable[["Server"], None]] = []  # run after learning stops, before close
         self.on_robot_created: list[Callable[[RobotSlot], None]] = []  # on first contact (handler thread)
+        self.on_robot_adopted: list[Callable[[RobotSlot], None]] = []  # taken over with another server's model
         self.fleet = Fleet(fleet)
         self.fleet.on_evict = self._evicted
         srv = fleet.server
@@ -107,9 +109,11 @@ class Server:
         self._stopped = False
         self._robot_of_key: dict[str, str] = {}  # valid predict/observe key -> robot id (parse once)
         self.other_servers: set[str] = set()
+        """ids of the other servers on the same prefix: they share the fleet (service/ownership.py)"""
         self._watcher: threading.Thread | None = None
         self._servers_lock = threading.Lock()  # the subscriber's and the watcher's threads both report
-        """ids of other servers on the same prefix: both would answer and learn every robot"""
+        self.ownership = Ownership(self)
+        self._serves = self.ownership.serves  # every predict and observe asks it: bound once
         self._stats_key = f"{keys.server_token_key(self.server_id, self.prefix)}/stats"
 
     # ------------------------------------------------------------------ lifecycle
@@ -121,6 +125,10 @@ class Server:
         self.worker.start()
         self.session = zenoh.open(self.zconf)
         p, s = self.prefix, self.session
+        # The layout before any endpoint: which servers are up, who owns what, the latest models.
+        for other in self._servers_now():
+            self._other_server(other, present=True)
+        self.ownership.start(s, set(self.other_servers))
         self._entities = [
             s.declare_queryable(keys.predict_wildcard(p), self._on_predict),
             s.declare_subscriber(keys.observe_wildcard(p), self._on_observe),
@@ -134,15 +142,15 @@ class Server:
             "server": self.server_id, "prefix": p, "pid": os.getpid(), "zid": str(s.zid()),
         })
         self._event("config", f"fleet from {self.config.source}", self.config.to_dict())
-        # Another server on this prefix would answer every predict too and learn every robot
-        # twice over, each its own model: both see each other's token and say so. The subscriber
-        # hears tokens that come and go; a look at the tokens every few seconds finds the ones
-        # that were there before this session's links were up.
+        # The servers on this prefix share its fleet: each sees the others' tokens (the subscriber
+        # hears tokens that come and go; a look every few seconds finds the ones that were there
+        # before this session's links were up) and owns the robots the hash gives it.
         self._entities.append(s.liveliness().declare_subscriber(keys.server_wildcard(p), self._on_server_token))
         self._watcher = threading.Thread(target=self._watch_servers, name="ffcomp-servers", daemon=True)
         self._watcher.start()
         # Announce last: once the token is visible every endpoint is declared.
         self._token = s.liveliness().declare_token(keys.server_token_key(self.server_id, p))
+        self.ownership.begin()
         log.info("ffcomp server %s serving %s/** (fleet %s)", self.server_id, p, self.config.source)
         return self
 
@@ -158,6 +166,10 @@ class Server:
             self.worker.stop(timeout=5.0)
             self.recorder.close()
             return
+        try:  # hand the robots over (final model records) while the worker still runs
+            self.ownership.stop()
+        except Exception:
+            log.exception("handing the robots over failed")
         for ent in [self._token, *reversed(self._entities)]:
             try:
                 if ent is not None:
@@ -225,12 +237,16 @@ class Server:
         except Exception:  # diagnostics must never take the server down
             log.exception("liveliness sample")
 
+    def _servers_now(self) -> set[str]:
+        """The server ids whose tokens are visible now (one bounded liveliness get)."""
+        return {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                for r in self.session.liveliness().get(keys.server_wildcard(self.prefix), timeout=1.0)
+                if r.ok is not None} - {self.server_id}
+
     def _watch_servers(self) -> None:
         while not self._stopped:
             try:
-                seen = {str(r.ok.key_expr).rsplit("/", 1)[-1]
-                        for r in self.session.liveliness().get(keys.server_wildcard(self.prefix), timeout=1.0)
-                        if r.ok is not None}
+                seen = self._servers_now()
                 for other in seen - self.other_servers:
                     self._other_server(other, present=True)
             except Exception:  # the session is closing, or a passing fault: look again later
@@ -245,11 +261,12 @@ class Server:
             if other == self.server_id or present == (other in self.other_servers):
                 return
             (self.other_servers.add if present else self.other_servers.discard)(other)
+            self.ownership.members_changed(set(self.other_servers))
         if present:
-            log.warning("another ffcomp server, %s, serves prefix %s/**: both answer and learn every robot. "
-                        "Give each server its own --prefix.", other, self.prefix)
-            self._event("other_server", f"server {other} also serves {self.prefix}/**", {"server": other})
+            log.info("ffcomp server %s shares prefix %s/**: each serves the robots it owns", other, self.prefix)
+            self._event("other_server", f"server {other} shares {self.prefix}/**", {"server": other})
         else:
+            log.info("ffcomp server %s left prefix %s/**: its robots are taken over", other, self.prefix)
             self._event("other_server_gone", f"server {other} left {self.prefix}/**", {"server": other})
 
     def _event(self, event: str, message: str, detail: dict[str, Any] | None = None, robot: str | None = None) -> None:
@@ -308,6 +325,8 @@ class Server:
         try:
             key = str(query.key_expr)
             robot = self._robot_id(key)
+            if not self._serves(robot):  # another server owns it (or no one yet): its owner answers
+                return
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else None
             req = decode_predict_request(raw)
@@ -339,6 +358,8 @@ class Server:
             answers: list[tuple[str, bytes]] = []
             done: list[tuple[RobotSlot, dict[str, Any], Any, list[float]]] = []  # predicted, to remember
             for robot, item in items.items():
+                if keys.is_robot_id(robot) and not self._serves(robot):
+                    continue  # its owner answers it (every server sees the batch)
                 try:
                     req = check_predict_request_item(robot, item)
                     slot, state, delta_v, reply = self._predict(robot, req)
@@ -351,6 +372,8 @@ class Server:
                 except Exception as exc:
                     log.exception("batch predict for %s failed", robot)
                     answers.append((robot, self._refused(robot, _internal("predict", exc))))
+            if not answers:  # none of these robots is ours: no reply at all
+                return
             reply = encode_predict_batch_reply(answers)
             query.reply(keys.batch_predict_key(self.prefix), reply, encoding=ENC_MSGPACK)
             for slot, req, state, delta_v in done:
@@ -399,6 +422,8 @@ class Server:
         robot = None
         try:
             robot = self._robot_id(str(sample.key_expr))
+            if not self._serves(robot):
+                return
             raw = sample.payload.to_bytes()
             self._observe(robot, decode_observe(raw), raw)
         except Exception as exc:
@@ -411,6 +436,10 @@ class Server:
         try:
             raw = sample.payload.to_bytes()
             items = decode_observe_batch(raw)
+            serves = self._serves
+            items = {r: item for r, item in items.items() if not keys.is_robot_id(r) or serves(r)}
+            if not items:  # every robot in it belongs to other servers
+                return
             if self._recording:  # the batch as it was on the wire, once (a bad item in it is reported below)
                 self.recorder.record("observe_batch", None, raw, time.time_ns())
             bad_ids: list[str] = []
@@ -459,6 +488,8 @@ class Server:
         try:
             key = str(query.key_expr)
             robot, rest = keys.split_robot_key(key, self.prefix)
+            if not self.ownership.answers_admin(robot):  # its owner answers
+                return
             op = rest.partition("/")[2]
             if op not in keys.ADMIN_OPS:
                 raise MessageError("unknown_op", f"unknown admin op {op!r}; known: {', '.join(keys.ADMIN_OPS)}")
@@ -498,9 +529,11 @@ class Server:
     def fleet_listing(self, offset: int = 0, limit: int | None = None) -> bytes:
         """The FleetListing JSON of robots [offset, offset + limit) by id (all from offset if limit
         is None). It joins the entries kept at each publication: no learner work, whatever the fleet."""
-        slots = self.fleet.sorted_slots()
+        slots = self.fleet.sorted_slots()  # the robots it owns (it forgets those it gives up)
         page = slots[offset:] if limit is None else slots[offset:offset + limit]
-        head = {"v": 1, "server": self.server_id, "total": len(slots), "offset": offset}
+        own = self.ownership
+        head = {"v": 1, "server": self.server_id, "total": len(slots), "offset": offset,
+                "servers": sorted(own._members), "conflicts": sorted(own.conflicted)[:1024]}
         if limit is not None:
             head["limit"] = limit
         return b"".join((encode_json(head)[:-1], b',"robots":[', b",".join(s.published.fleet_json for s in page), b"]}"))
@@ -531,6 +564,7 @@ class Server:
                          "processed": w.processed, "internal_errors": w.internal_errors, "last_error": w.last_error},
             "errors_unattributed": self.errors_unattributed,
             "other_servers": sorted(self.other_servers),
+            "ownership": self.ownership.stats(),
             "recorder": self.recorder.stats(),
         }
 

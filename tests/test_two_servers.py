@@ -1,5 +1,5 @@
-"""Two servers on one prefix would both answer every predict and both learn every robot: each
-sees the other's liveliness token and reports it (stats, a warning, an event)."""
+"""Two servers on one prefix share its fleet (tests/test_sharding.py): each sees the other's
+liveliness token and reports it (stats, the log, an event), and leaves it when the other goes."""
 from __future__ import annotations
 
 import time
@@ -19,7 +19,7 @@ def _others(client: CompensationClient, server_id: str) -> list[str] | None:
     return None
 
 
-def test_a_second_server_on_the_same_prefix_is_reported_by_both(tmp_path) -> None:
+def test_a_second_server_on_the_same_prefix_is_seen_by_both(tmp_path) -> None:
     port_a = free_port()
     a = start_server(port_a, "--no-record", "--server-id", "first")
     b = start_server(None, "--no-record", "--server-id", "second", "--connect", f"tcp/127.0.0.1:{port_a}")
@@ -39,8 +39,9 @@ def test_a_second_server_on_the_same_prefix_is_reported_by_both(tmp_path) -> Non
             while _others(client, "first"):  # the second one left: no longer reported
                 assert time.monotonic() < deadline
                 time.sleep(0.1)
-        assert "another ffcomp server, second" in a.log()
-        assert "another ffcomp server, first" in b.log()
+        assert "ffcomp server second shares prefix ffcomp" in a.log()
+        assert "ffcomp server first shares prefix ffcomp" in b.log()
+        assert "ffcomp server second left prefix ffcomp" in a.log()
     finally:
         b.stop()
         a.stop()
