@@ -1,6 +1,6 @@
 """The admin command line: `ffcomp info|fleet|reset|freeze|unfreeze|snapshot`.
 
-    ffcomp fleet                                   # robots the server holds, one row each
+    ffcomp fleet                                   # robots of every server (merged), one row each, with its owner
     ffcomp info ssl-3 [--config-only]              # one robot's model, counters (and class config)
     ffcomp reset ssl-3 ssl-4 | --all               # forget the model(s)
     ffcomp freeze ssl-3 | --all                    # predict only, no learning
@@ -81,14 +81,29 @@ def format_config(reply: dict[str, Any]) -> str:
     return format_kv(rows)
 
 
-def format_fleet(listing: dict[str, Any]) -> str:
-    robots = listing.get("robots") or []
-    head = f"server {listing.get('server')}: {len(robots)} robot{'s' if len(robots) != 1 else ''}"
-    if not robots:
+def format_fleet(listings: Sequence[dict[str, Any]]) -> str:
+    """Every server's listing merged into one table by robot id, with the server that owns each
+    robot; a robot two servers list (a split, reported by both) shows both, marked."""
+    by_robot: dict[str, list[tuple[str, dict[str, Any]]]] = {}
+    for listing in listings:
+        for r in listing.get("robots") or []:
+            by_robot.setdefault(str(r.get("robot")), []).append((str(listing.get("server")), r))
+    servers = sorted({str(x.get("server")) for x in listings} | {s for x in listings for s in x.get("servers") or []})
+    conflicts = sorted({c for x in listings for c in x.get("conflicts") or []})
+    n = len(by_robot)
+    head = f"{n} robot{'s' if n != 1 else ''} on {len(servers)} server{'s' if len(servers) != 1 else ''} ({', '.join(servers)})"
+    split = sorted(r for r, owners in by_robot.items() if len(owners) > 1)
+    if split:
+        head += f"\nSPLIT: listed by two servers at once: {', '.join(split)}"
+    if conflicts:
+        head += f"\nclaimed by two servers earlier (settled): {', '.join(conflicts)}"
+    if not by_robot:
         return head
-    rows = [[r.get("robot"), r.get("class"), r.get("learner"), r.get("samples"), r.get("model_size"),
-             r.get("frozen"), r.get("error_rms")] for r in robots]
-    return head + "\n" + format_table(["ROBOT", "CLASS", "LEARNER", "SAMPLES", "MODEL", "FROZEN", "ERROR_RMS"], rows)
+    rows = [[rid, owner + (" (SPLIT)" if len(owners) > 1 else ""), r.get("class"), r.get("learner"), r.get("samples"),
+             r.get("model_size"), r.get("frozen"), r.get("error_rms")]
+            for rid, owners in sorted(by_robot.items()) for owner, r in owners]
+    return head + "\n" + format_table(["ROBOT", "OWNER", "CLASS", "LEARNER", "SAMPLES", "MODEL", "FROZEN", "ERROR_RMS"],
+                                      rows)
 
 
 # --------------------------------------------------------------------------- plumbing
@@ -171,7 +186,7 @@ def info_main(argv: list[str]) -> int:
 
 
 def fleet_main(argv: list[str]) -> int:
-    p = _parser("fleet", "list the robots a server holds, with model summaries")
+    p = _parser("fleet", "list the robots of every server on the prefix (merged), with their owner and models")
     args = p.parse_args(argv)
 
     def body(client: Any) -> int:
@@ -179,7 +194,7 @@ def fleet_main(argv: list[str]) -> int:
         if args.json:
             _print_json(listings[0] if len(listings) == 1 else listings)
         else:
-            print("\n\n".join(format_fleet(listing) for listing in listings))
+            print(format_fleet(listings))
         return 0
 
     return _run("fleet", args, body)

@@ -768,7 +768,8 @@ class CompensationClient:
         return self._query_one(key, timeout)
 
     def fleet(self, timeout: float | None = None) -> list[dict[str, Any]]:
-        """The FleetListing of every server that answers (usually one). Raises ServerUnavailable if none."""
+        """The FleetListing of every server that answers (servers sharing a fleet list the robots each
+        owns). Raises ServerUnavailable if none."""
         listings = [codec.decode_json("fleet_listing", r) for r in self._query(keys.fleet_key(self.prefix), timeout,
                                                                                zenoh.QueryTarget.ALL)]
         return listings
@@ -782,7 +783,8 @@ class CompensationClient:
             raise ClientConfigError("client is closed")
         wait = self.admin_timeout if timeout is None else timeout
         payloads: list[bytes] = []
-        for reply in self.session.get(key, timeout=wait, target=target):
+        # consolidation NONE: servers sharing a fleet answer a fleet query on the same key, each its own
+        for reply in self.session.get(key, timeout=wait, target=target, consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
                 payloads.append(reply.ok.payload.to_bytes())
                 continue

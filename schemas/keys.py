@@ -8,6 +8,7 @@
     <prefix>/robot/<id>/admin/<op>     queryable   JSON AdminInfo | AdminAck | AdminConfig
     <prefix>/fleet                     queryable   JSON FleetListing, sorted by robot id; selector parameters
                                                    offset, limit page it (<prefix>/fleet?offset=200;limit=100)
+    <prefix>/fleet/<server-id>         queryable   JSON FleetListing of that server (<prefix>/fleet/*: every one)
     <prefix>/batch/predict             queryable   PredictBatchRequest -> PredictBatchReply | ErrorReply
     <prefix>/batch/observe             subscriber  ObserveBatch
     <prefix>/server/<server-id>        liveliness token: a server is up (and shares the fleet)
@@ -85,6 +86,11 @@ def admin_key(robot: str, op: str, prefix: str = DEFAULT_PREFIX) -> str:
 
 def fleet_key(prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/fleet"
+
+
+def server_fleet_key(server_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """One server's FleetListing on a key of its own: ``<prefix>/fleet/*`` gets every server's."""
+    return f"{prefix}/fleet/{check_server_id(server_id)}"
 
 
 def batch_predict_key(prefix: str = DEFAULT_PREFIX) -> str:
@@ -167,7 +173,7 @@ __all__ = [
     "DEFAULT_PREFIX", "ROBOT_ID_PATTERN", "ADMIN_OPS", "ENC_MSGPACK", "ENC_JSON",
     "is_robot_id", "check_robot_id", "check_prefix", "check_server_id",
     "robot_key", "predict_key", "observe_key", "errors_key", "global_errors_key", "admin_key", "fleet_key", "server_token_key",
-    "owner_token_key", "model_key", "owner_wildcard", "model_wildcard", "split_owner_key",
+    "owner_token_key", "model_key", "server_fleet_key", "owner_wildcard", "model_wildcard", "split_owner_key",
     "batch_predict_key", "batch_observe_key",
     "predict_wildcard", "observe_wildcard", "admin_wildcard", "errors_wildcard", "server_wildcard",
     "split_robot_key",

@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "--config is Zenoh's configuration only")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key-expression prefix (default: %(default)s)")
     p.add_argument("--server-id", help="id in the liveliness token <prefix>/server/<id> (default: host-pid)")
+    p.add_argument("--shards", type=int, metavar="N",
+                   help="run N server processes that share the fleet behind a router on the Zenoh endpoints "
+                   "(service/shards.py); each gets the server id <server-id or host>-<k> and <data>/shard-<k>")
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(p)
@@ -62,6 +65,17 @@ def serve_main(argv: list[str]) -> int:
 
         print(json.dumps(fleet.to_dict(), indent=2))
         return 0
+    if args.shards is not None:
+        if not 1 <= args.shards <= 64:
+            print(f"ffcomp serve: --shards must be in 1..64, got {args.shards}", file=sys.stderr)
+            return 2
+        if args.foxglove is not None:
+            print("ffcomp serve: --foxglove serves one process's view; it cannot be combined with --shards",
+                  file=sys.stderr)
+            return 2
+        from ffcomp.service.shards import run_shards
+
+        return run_shards(args, argv)
     try:
         # a Zenoh client of a router (--mode client) reaches everything through it: no listener of its own
         zconf = zenoh_config(args, default_listen=[] if args.mode == "client" else [DEFAULT_SERVER_ENDPOINT])

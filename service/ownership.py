@@ -278,7 +278,7 @@ class Ownership:
         self._seq[robot] = seq = self._seq.get(robot, 0) + 1
         rec = ModelRecord(robot=robot, server=self.me, epoch=self._epoch.get(robot, 1), seq=seq, n=pub.n,
                           taken_ns=pub.taken_ns, final=final, robot_class=slot.cls.name,
-                          payload=codec.encode(pub.comp.get_state()))
+                          state=codec.encode(pub.comp.get_state()))
         assert self.replica is not None
         self.replica.put(rec)
         self._put_version[robot] = pub.version

@@ -8,15 +8,17 @@ a robot over restores the model from its own copy without asking the dead owner.
 with zenohd, a storage on ``<prefix>/robot/*/model`` holds the same records (README, "Sharing a
 fleet").
 
-A record is two parts: the attachment, a small msgpack header {v, robot, server, epoch, seq, n,
-taken_ns, final, class} that is decoded on arrival, and the payload, the compensator state
-(Compensator.get_state, msgpack), decoded only by a server that restores it. "Latest" is the
+A record is one payload in two parts, so that a storage keeps it whole: the length of the header
+(4 bytes, big-endian), the header (msgpack {v, robot, server, epoch, seq, n, taken_ns, final,
+class}), decoded on arrival, and the compensator state (Compensator.get_state, msgpack), decoded
+only by a server that restores it. "Latest" is the
 largest (epoch, seq): each claim of a robot starts a new epoch (the previous one + 1), each put in
 it a new seq, so records of a robot that changed hands are ordered however they arrive.
 """
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -30,6 +32,7 @@ from ffcomp.service.compensator import Compensator
 log = logging.getLogger("ffcomp.replica")
 
 RECORD_VERSION = 1
+_HEADER_LEN = struct.Struct(">I")
 ENC_MSGPACK = zenoh.Encoding(keys.ENC_MSGPACK)
 
 
@@ -46,7 +49,7 @@ class ModelRecord:
     final: bool
     """put by an owner that was handing the robot over: it learns nothing after this"""
     robot_class: str
-    payload: bytes
+    state: bytes
     """msgpack of the compensator state"""
 
     @property
@@ -60,18 +63,27 @@ class ModelRecord:
 
     def compensator(self) -> Compensator:
         """The model itself; StateError / MessageError if the payload is not a compensator state."""
-        return Compensator.from_state(codec.unpack_large(self.payload))
+        return Compensator.from_state(codec.unpack_large(self.state))
+
+    def payload(self) -> bytes:
+        header = codec.encode(self.header())
+        return b"".join((_HEADER_LEN.pack(len(header)), header, self.state))
 
 
-def record_of(header_bytes: bytes, payload: bytes) -> ModelRecord:
-    """A ModelRecord from an attachment and a payload; MessageError("bad_payload") naming the problem."""
-    h = codec.unpack(header_bytes)
+def record_of(payload: bytes) -> ModelRecord:
+    """A ModelRecord from its payload; MessageError("bad_payload") naming the problem."""
+    if len(payload) < _HEADER_LEN.size:
+        raise MessageError("bad_payload", f"model record of {len(payload)} bytes has no header")
+    (size,) = _HEADER_LEN.unpack_from(payload)
+    if size > len(payload) - _HEADER_LEN.size:
+        raise MessageError("bad_payload", f"model record header of {size} bytes overruns the {len(payload)}-byte record")
+    h = codec.unpack(payload[_HEADER_LEN.size:_HEADER_LEN.size + size])
     if type(h) is not dict or h.get("v") != RECORD_VERSION:
         raise MessageError("bad_payload", f"model record header must be a map with v = {RECORD_VERSION}")
     try:
         rec = ModelRecord(robot=keys.check_robot_id(h["robot"]), server=str(h["server"]), epoch=int(h["epoch"]),
                           seq=int(h["seq"]), n=int(h["n"]), taken_ns=int(h["taken_ns"]), final=bool(h["final"]),
-                          robot_class=str(h["class"]), payload=payload)
+                          robot_class=str(h["class"]), state=payload[_HEADER_LEN.size + size:])
     except (KeyError, TypeError, ValueError) as exc:
         raise MessageError("bad_payload", f"model record header: missing or bad field {exc}"[:200]) from None
     return rec
@@ -130,16 +142,13 @@ class ModelReplica:
     def put(self, rec: ModelRecord) -> None:
         """Publish a record of this server's (and keep it: a session's own puts are not relied on)."""
         self.keep(rec)
-        self.session.put(keys.model_key(rec.robot, self.prefix), rec.payload, encoding=ENC_MSGPACK,
-                         attachment=codec.encode(rec.header()), priority=zenoh.Priority.DATA_LOW,
+        self.session.put(keys.model_key(rec.robot, self.prefix), rec.payload(), encoding=ENC_MSGPACK,
+                         priority=zenoh.Priority.DATA_LOW,
                          congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _take(self, sample: Any) -> None:
         try:
-            att = sample.attachment
-            if att is None:
-                raise MessageError("bad_payload", "model record without its header attachment")
-            rec = record_of(att.to_bytes(), sample.payload.to_bytes())
+            rec = record_of(sample.payload.to_bytes())
             if str(sample.key_expr) != keys.model_key(rec.robot, self.prefix):
                 raise MessageError("bad_payload", f"model record of {rec.robot} on key {sample.key_expr}")
             self.received += 1
@@ -160,7 +169,7 @@ class ModelReplica:
             for rec in list(self._records.values()):
                 key = keys.model_key(rec.robot, self.prefix)
                 if wanted.intersects(zenoh.KeyExpr(key)):
-                    query.reply(key, rec.payload, encoding=ENC_MSGPACK, attachment=codec.encode(rec.header()))
+                    query.reply(key, rec.payload(), encoding=ENC_MSGPACK)
         except Exception:
             log.exception("model query")
 

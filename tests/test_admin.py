@@ -118,7 +118,15 @@ def test_in_process_entry_point_and_formatters(server, robots, capsys) -> None:
     listing = {"v": 1, "server": "s1", "robots": [
         {"robot": "x", "class": "ssl", "learner": "lwpr", "samples": 3, "model_size": 2, "frozen": False,
          "error_rms": [0.1, 0.25]}]}
-    lines = format_fleet(listing).splitlines()
-    assert lines[0] == "server s1: 1 robot" and lines[1].split()[0] == "ROBOT"
-    assert lines[3].split() == ["x", "ssl", "lwpr", "3", "2", "no", "0.1", "0.25"]
+    lines = format_fleet([listing]).splitlines()
+    assert lines[0] == "1 robot on 1 server (s1)" and lines[1].split()[:2] == ["ROBOT", "OWNER"]
+    assert lines[3].split() == ["x", "s1", "ssl", "lwpr", "3", "2", "no", "0.1", "0.25"]
+    # two servers' listings merge by robot id; one robot listed by both is a split, shown on both rows
+    other = {"v": 1, "server": "s2", "servers": ["s1", "s2"], "conflicts": ["x"], "robots": [
+        dict(listing["robots"][0], robot="a"), dict(listing["robots"][0], samples=1)]}
+    lines = format_fleet([listing, other]).splitlines()
+    assert lines[0] == "2 robots on 2 servers (s1, s2)"
+    assert lines[1] == "SPLIT: listed by two servers at once: x"
+    assert lines[2] == "claimed by two servers earlier (settled): x"
+    assert [ln.split()[:3] for ln in lines[5:]] == [["a", "s2", "ssl"], ["x", "s1", "(SPLIT)"], ["x", "s2", "(SPLIT)"]]
     assert format_table(["A", "B"], [[1, True]]).splitlines() == ["A  B", "-  ---", "1  yes"]
