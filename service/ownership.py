@@ -338,7 +338,8 @@ class Ownership:
     # ------------------------------------------------------------------ reports
     def stats(self) -> dict[str, Any]:
         return {
-            "servers": sorted(self._members), "owned": len(self._owned), "claims": self.claims,
+            "servers": sorted(self._members), "settled": time.monotonic() >= self._settled_at,
+            "owned": len(self._owned), "claims": self.claims,
             "takeovers": self.takeovers, "releases": self.releases, "conflicts": self.conflicts,
             "conflicted_robots": dict(sorted(self.conflicted.items())[:32]), "model_puts": self.model_puts,
             "put_errors": self.put_errors,
