@@ -9,6 +9,7 @@ BENCHES = {
     "service": "ffcomp.bench.service:main",
     "soak": "ffcomp.bench.soak:main",
     "failover": "ffcomp.bench.failover:main",
+    "shards": "ffcomp.bench.shards:main",
 }
 
 

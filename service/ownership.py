@@ -144,6 +144,16 @@ class Ownership:
         """Admin ops on ``robot`` are answered here: its owner, or (nobody owns it) the server the hash picks."""
         return robot in self._owned or (self._wanted(robot) and not self._claimants.get(robot))
 
+    def forget(self, robot: str) -> None:
+        """The robot is gone from this server (evicted, never learned): drop its token, no record.
+        Called with the fleet's lock held, so it takes no lock of its own (the pop is atomic)."""
+        token = self._owned.pop(robot, None)
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:
+                log.debug("owner token undeclare failed", exc_info=True)
+
     def owned(self) -> list[str]:
         return list(self._owned)
 

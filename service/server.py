@@ -227,6 +227,7 @@ class Server:
 
     def _evicted(self, slot: RobotSlot) -> None:
         log.info("robot %s evicted (never learned, silent; server.max_robots reached)", slot.robot)
+        self.ownership.forget(slot.robot)
         self._event("evict", f"robot {slot.robot} evicted: untrained and silent, its place was needed",
                     {"evicted_total": self.fleet.evicted}, slot.robot)
 

@@ -176,3 +176,45 @@ def test_a_killed_server_s_robots_are_taken_over_with_their_models() -> None:
     assert all(o["conflicts"] == 0 for o in r["ownership"].values())
     # the client counted every fallback (and raised none: the run would have stopped)
     assert sum(res["client"]["fallback_reasons"].values()) == res["client"]["total"]["fallbacks"] > 0
+
+
+def test_serve_shards_runs_n_servers_behind_one_endpoint_and_restarts_a_dead_one(tmp_path: Path) -> None:
+    """`ffcomp serve --shards 2`: clients use the one endpoint as with a single server; the robots
+    spread over `<id>-0` and `<id>-1`; a shard killed is started again and gets its robots back."""
+    import os
+    import signal
+
+    port = free_port()
+    log = open(tmp_path / "shards.log", "wb")
+    parent = subprocess.Popen([sys.executable, "-m", "ffcomp", "serve", "--shards", "2", "--server-id", "pack",
+                               "--listen", f"tcp/127.0.0.1:{port}", "--fleet", str(FLEET), "--no-record",
+                               "--data", str(tmp_path / "data")],
+                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=str(REPO))
+    try:
+        wait_listening(port, parent)
+        with CompensationClient(client_mode_config(f"tcp/127.0.0.1:{port}"), timeout=1.0) as client:
+            _wait(lambda: sorted(_tokens(client.session, "ffcomp/server/*")) == ["ffcomp/server/pack-0",
+                                                                                  "ffcomp/server/pack-1"],
+                  (tmp_path / "shards.log").read_text()[-2000:], 120.0)
+            _wait(lambda: all((server_stats_of(client, s) or {}).get("ownership", {}).get("settled")
+                              for s in ("pack-0", "pack-1")), "not settled")
+
+            def all_served() -> bool:
+                results = client.predict_batch({rid: [0.2, 0.1, 0.4] for rid in ROBOTS})
+                return not any(r.fallback for r in results.values())
+
+            _wait(all_served, "not every robot served")
+            want = {rid: [owner_of(rid, ("pack-0", "pack-1"))] for rid in ROBOTS}
+            assert _owners(client.session) == want
+            pids = {int(c) for c in Path(f"/proc/{parent.pid}/task/{parent.pid}/children").read_text().split()}
+            assert len(pids) == 2
+            victim = next(p for p in pids if "pack-0" in Path(f"/proc/{p}/cmdline").read_text())
+            os.kill(victim, signal.SIGKILL)  # the parent starts it again; meanwhile pack-1 serves all
+            _wait(lambda: all(o == ["pack-1"] for o in _owners(client.session).values()), "no takeover")
+            _wait(lambda: _owners(client.session) == want, f"not handed back: {_owners(client.session)}", 120.0)
+            _wait(all_served, "not every robot served after the return")
+        assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["shard-0", "shard-1"]
+    finally:
+        assert stop_process(parent, timeout=30.0) == 0, (tmp_path / "shards.log").read_text()[-3000:]
+        log.close()
+    assert "pack-0 exited with -9: starting it again" in (tmp_path / "shards.log").read_text()
