@@ -1,4 +1,4 @@
-# ffcomp server image: `docker compose up` runs a zenohd router and the compensation server.
+# ffcomp server image: `docker compose up` runs a zenohd router and two compensation servers sharing a fleet.
 FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./

@@ -106,6 +106,7 @@ class Ownership:
             if reply.ok is not None:
                 self._token_seen(str(reply.ok.key_expr), present=True)
         self.replica = ModelReplica(session, self.prefix)
+        self.replica.on_final = self._wake.set  # a robot handed over: claim it without waiting for the next look
         self.replica.start()
 
     def begin(self) -> None:
@@ -135,7 +136,7 @@ class Ownership:
         """True if this server answers and learns ``robot`` (claiming it now if it is free and ours)."""
         if robot in self._owned:
             return True
-        if self._stopping or time.monotonic() < self._settled_at or not self._wanted(robot):
+        if self._stopping or not self._wanted(robot):
             return False
         with self._lock:
             return self._claim_if_free(robot, "contact")
@@ -227,6 +228,8 @@ class Ownership:
             return True
         if self._stopping or self._claimants.get(robot) or not self._handover_ready(robot):
             return False
+        if time.monotonic() < self._settled_at and robot not in self._gone:
+            return False  # a new robot, while the others may not see this server yet (one given up is safe)
         srv = self.server
         rec = self.replica.latest(robot) if self.replica is not None else None
         slot = srv.fleet.get(robot)
@@ -307,7 +310,7 @@ class Ownership:
             self._wake.clear()
 
     def _reconcile(self) -> None:
-        if time.monotonic() < self._settled_at:
+        if self._thread is None:  # before begin(): the layout is still being learned
             return
         srv = self.server
         with self._lock:
@@ -328,7 +331,8 @@ class Ownership:
                     continue
                 if self._wanted(robot):
                     self._claim_if_free(robot, "takeover" if robot in self._gone else "layout")
-                elif srv.fleet.get(robot) is not None and self._claimants.get(robot):
+                elif time.monotonic() >= self._settled_at and srv.fleet.get(robot) is not None \
+                        and self._claimants.get(robot):
                     srv.fleet.remove(robot)  # restored here, but owned elsewhere: not ours to list
 
     def _put_changed(self) -> None:

@@ -21,7 +21,7 @@ import logging
 import struct
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import zenoh
 
@@ -109,6 +109,8 @@ class ModelReplica:
         self.received = 0
         self.rejected = 0
         self._entities: list[Any] = []
+        self.on_final: Callable[[], None] | None = None
+        """called when a final record (a robot handed over) is kept"""
 
     def start(self, fill_timeout: float = 2.0) -> None:
         """Subscribe, answer gets, and fill from the other servers' copies (one bounded get)."""
@@ -152,7 +154,8 @@ class ModelReplica:
             if str(sample.key_expr) != keys.model_key(rec.robot, self.prefix):
                 raise MessageError("bad_payload", f"model record of {rec.robot} on key {sample.key_expr}")
             self.received += 1
-            self.keep(rec)
+            if self.keep(rec) and rec.final and self.on_final is not None:
+                self.on_final()
         except MessageError as err:
             self.rejected += 1
             log.warning("model record on %s refused: %s", sample.key_expr, err.message)

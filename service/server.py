@@ -135,10 +135,11 @@ class Server:
             s.declare_queryable(keys.batch_predict_key(p), self._on_predict_batch),
             s.declare_subscriber(keys.batch_observe_key(p), self._on_observe_batch),
             s.declare_queryable(keys.admin_wildcard(p), self._on_admin),
-            s.declare_queryable(keys.fleet_key(p), self._on_fleet),
+            s.declare_queryable(keys.fleet_key(p), lambda q: self._on_fleet(q, keys.fleet_key(p))),
             # and on a key of its own: a get on <prefix>/fleet/* has one reply per server whatever the
             # consolidation of the tool that asks (the REST plugin's, say)
-            s.declare_queryable(keys.server_fleet_key(self.server_id, p), self._on_fleet),
+            s.declare_queryable(keys.server_fleet_key(self.server_id, p),
+                                lambda q: self._on_fleet(q, keys.server_fleet_key(self.server_id, p))),
             s.declare_queryable(self._stats_key, self._on_stats),
         ]
         self._event("start", f"server {self.server_id} started", {
@@ -542,13 +543,11 @@ class Server:
             head["limit"] = limit
         return b"".join((encode_json(head)[:-1], b',"robots":[', b",".join(s.published.fleet_json for s in page), b"]}"))
 
-    def _on_fleet(self, query: Any) -> None:
+    def _on_fleet(self, query: Any, key: str) -> None:
+        """A FleetListing query on ``key`` (<prefix>/fleet or this server's own listing key)."""
         try:
             offset, limit = _fleet_page(query.parameters)
-            key = str(query.key_expr)
-            own = keys.server_fleet_key(self.server_id, self.prefix)
-            query.reply(own if zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(own)) else keys.fleet_key(self.prefix),
-                        self.fleet_listing(offset, limit), encoding=ENC_JSON)
+            query.reply(key, self.fleet_listing(offset, limit), encoding=ENC_JSON)
         except MessageError as err:
             self._reply_err(query, encode_json(error_of(err)), ENC_JSON)
         except Exception as exc:
