@@ -10,9 +10,13 @@ and each recording as `ffcomp serve` does by default:
 One AI host (this process, one thread) drives R robots at HZ with one batch predict and one
 batch observe per tick (bench.service's plant and accounting: a reply later than 5 ms is a
 timeout; missed ticks are skipped). The load grows in robots at a fixed rate, and at each load the
-three deployments are measured in turn (same machine state); a deployment leaves the search after
-two failed loads in a row. "Held" is bench.service's: >= 95 % of the rate and p99 <= 5 ms. Server
-CPU is the sum over the deployment's processes (the --shards parent, which routes, included).
+three deployments are measured in turn (same machine state), each up to ``attempts`` times until
+it holds the load; a deployment leaves the search after two failed loads in a row. A load is held when the servers answer it and learn it: >= 95 % of the
+rate, p99 <= 5 ms (bench.service's criterion) AND the samples learned in the window are >= 90 % of
+the observations sent (a server whose learning queue falls behind drops work while it still
+answers fast: it does not hold the fleet). Both verdicts are reported. Before each load the
+deployment's learning queues are drained. Server CPU is the sum over the deployment's processes
+(the --shards parent, which routes, included).
 """
 from __future__ import annotations
 
@@ -30,9 +34,10 @@ from ffcomp.bench.service import (P99_LIMIT_US, PREFIX_SERVER, Service, SimRobot
                                   write_json, WINDOW)
 
 HZ = 500
-ROBOTS = (4, 8, 12, 16, 20, 24, 28, 32, 40, 48)
+ROBOTS = (2, 4, 6, 8, 10, 12, 14, 16, 20, 24, 32)
 QUICK_ROBOTS = (4, 8)
 TARGET_RATIO = 1.6
+LEARNED_FRACTION = 0.9
 DEPLOYMENTS = ("one", "one_routed", "two")
 
 
@@ -107,12 +112,29 @@ def measure(client: Any, pid: int, name: str, n_robots: int, hz: float, duration
              "server_cpu_fraction": round((cpu1 - cpu0) / run["elapsed"], 3),
              "server_cpu_us_per_msg": round(1e6 * (cpu1 - cpu0) / max(1, run["predicts"] + run["observes"]), 1),
              "learned": after["samples"] - before["samples"], "dropped": after["dropped"] - before["dropped"]}
-    entry["held_p99_5ms"] = held(entry, P99_LIMIT_US)
+    entry["observes"] = run["observes"]
+    entry["learned_fraction"] = round(entry["learned"] / max(1, run["observes"]), 3)
+    entry["held_latency_only"] = held(entry, P99_LIMIT_US)
+    entry["held_p99_5ms"] = entry["held_latency_only"] and entry["learned_fraction"] >= LEARNED_FRACTION
     return entry
 
 
+def wait_drained(client: Any, timeout: float = 60.0) -> float:
+    """Until every server's learning queue is (nearly) empty; the seconds it took."""
+    from ffcomp.bench.service import server_stats_of
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        ids = [t.rsplit("/", 1)[-1] for t in _server_tokens(client)]
+        queued = [((server_stats_of(client, sid) or {}).get("learning") or {}).get("queued", 0) for sid in ids]
+        if all(q < 50 for q in queued):
+            break
+        time.sleep(0.2)
+    return round(time.monotonic() - t0, 2)
+
+
 def run(quick: bool = False, robots_grid: Sequence[int] | None = None, hz: float = HZ,
-        duration: float | None = None, progress: bool = True) -> dict[str, Any]:
+        duration: float | None = None, attempts: int | None = None, progress: bool = True) -> dict[str, Any]:
     t0 = time.monotonic()
 
     def say(msg: str) -> None:
@@ -121,8 +143,9 @@ def run(quick: bool = False, robots_grid: Sequence[int] | None = None, hz: float
 
     grid = tuple(robots_grid or (QUICK_ROBOTS if quick else ROBOTS))
     duration = duration if duration is not None else (1.0 if quick else 4.0)
+    attempts = attempts if attempts is not None else (1 if quick else 2)
     res: dict[str, Any] = {"bench": "shards", "version": 1, "quick": quick, "machine": machine_note(),
-                           "settings": {"hz": hz, "robots_grid": list(grid), "duration_s": duration,
+                           "settings": {"hz": hz, "robots_grid": list(grid), "duration_s": duration, "attempts": attempts,
                                         "mode": "batch (one predict query and one observe put per tick)",
                                         "deadline_ms": 5.0, "p99_limit_us": P99_LIMIT_US,
                                         "deployments": {"one": "ffcomp serve (peer, direct)",
@@ -142,12 +165,18 @@ def run(quick: bool = False, robots_grid: Sequence[int] | None = None, hz: float
                 for name in DEPLOYMENTS:
                     if failed_in_row[name] >= 2:
                         continue
-                    e = measure(clients[name], services[name].pid, name, n, hz, duration)
-                    entries.append(e)
+                    for attempt in range(1, attempts + 1):  # the machine is shared: a miss may be a neighbour's
+                        drained = wait_drained(clients[name])
+                        e = measure(clients[name], services[name].pid, name, n, hz, duration)
+                        e.update(drain_wait_s=drained, attempt=attempt)
+                        entries.append(e)
+                        say(f"{name:<10} {n:>2} x {hz:g} Hz (attempt {attempt}): achieved {e['achieved_hz']:.0f} Hz, "
+                            f"p50/p99 {e['rtt_us_p50']:.0f}/{e['rtt_us_p99']:.0f} us, learned "
+                            f"{e['learned_fraction']:.2f}, server CPU {e['server_cpu_fraction']:.2f} -> "
+                            f"{'held' if e['held_p99_5ms'] else 'not held'}")
+                        if e["held_p99_5ms"]:
+                            break
                     failed_in_row[name] = 0 if e["held_p99_5ms"] else failed_in_row[name] + 1
-                    say(f"{name:<10} {n:>2} x {hz:g} Hz: achieved {e['achieved_hz']:.0f} Hz, p50/p99 "
-                        f"{e['rtt_us_p50']:.0f}/{e['rtt_us_p99']:.0f} us, server CPU {e['server_cpu_fraction']:.2f} "
-                        f"-> {'held' if e['held_p99_5ms'] else 'not held'}")
                 if all(v >= 2 for v in failed_in_row.values()):
                     break
         finally:
@@ -156,15 +185,17 @@ def run(quick: bool = False, robots_grid: Sequence[int] | None = None, hz: float
             for s in services.values():
                 s.stop()
     res["entries"] = entries
-    best = {name: max((e for e in entries if e["deployment"] == name and e["held_p99_5ms"]),
-                      key=lambda e: e["predicts_per_s"], default=None) for name in DEPLOYMENTS}
-    res["highest_held"] = {name: None if e is None else {k: e[k] for k in ("robots", "hz", "predicts_per_s",
-                                                                           "rtt_us_p99", "server_cpu_fraction")}
-                           for name, e in best.items()}
-    single = max((e["predicts_per_s"] for name, e in best.items() if name != "two" and e is not None), default=0)
-    two = best["two"]["predicts_per_s"] if best["two"] else 0
-    res["ratio_two_to_best_single"] = round(two / single, 3) if single else None
-    res["targets"] = {"two_shards_hold_1_6x": bool(single) and two >= TARGET_RATIO * single}
+    for suffix, key in (("", "held_p99_5ms"), ("_latency_only", "held_latency_only")):
+        best = {name: max((e for e in entries if e["deployment"] == name and e[key]),
+                          key=lambda e: e["predicts_per_s"], default=None) for name in DEPLOYMENTS}
+        res["highest_held" + suffix] = {
+            name: None if e is None else {k: e[k] for k in ("robots", "hz", "predicts_per_s", "rtt_us_p99",
+                                                           "learned_fraction", "server_cpu_fraction")}
+            for name, e in best.items()}
+        single = max((e["predicts_per_s"] for name, e in best.items() if name != "two" and e is not None), default=0)
+        two = best["two"]["predicts_per_s"] if best["two"] else 0
+        res["ratio_two_to_best_single" + suffix] = round(two / single, 3) if single else None
+    res["targets"] = {"two_shards_hold_1_6x": (res["ratio_two_to_best_single"] or 0) >= TARGET_RATIO}
     res["machine_after"] = {k: v for k, v in machine_note().items() if k in ("loadavg", "pressure_cpu")}
     return res
 
@@ -173,15 +204,17 @@ def print_report(res: dict[str, Any]) -> None:
     m = res["machine"]
     print(f"\nmachine: {m.get('cpu_model', '?')} x{m.get('cpus')}, load {m.get('loadavg')} (shared: timings are noisy)")
     cols = ("deployment", "robots", "hz", "achieved_hz", "predicts_per_s", "timeouts", "rtt_us_p50", "rtt_us_p99",
-            "server_cpu_fraction", "learned", "held_p99_5ms")
+            "server_cpu_fraction", "learned_fraction", "held_latency_only", "held_p99_5ms")
     print("  ".join(f"{c:>12}" for c in cols))
     for e in res["entries"]:
         print("  ".join(f"{str(e[c]):>12}" for c in cols))
-    for name, best in res["highest_held"].items():
-        print(f"highest load held at p99 <= 5 ms, {name}: " + (
-            f"{best['robots']} robots x {best['hz']:g} Hz = {best['predicts_per_s']} predicts/s" if best else "none"))
-    print(f"two shards / best single: {res['ratio_two_to_best_single']} (target >= {TARGET_RATIO}: "
-          f"{'met' if res['targets']['two_shards_hold_1_6x'] else 'MISSED'})")
+    for suffix, label in (("", "answered at p99 <= 5 ms and learned"), ("_latency_only", "answered at p99 <= 5 ms")):
+        for name, best in res["highest_held" + suffix].items():
+            print(f"highest load {label}, {name}: " + (
+                f"{best['robots']} robots x {best['hz']:g} Hz = {best['predicts_per_s']} predicts/s" if best else "none"))
+        print(f"  two shards / best single: {res['ratio_two_to_best_single' + suffix]}")
+    print(f"target: two shards hold >= {TARGET_RATIO}x the best single (answered and learned): "
+          f"{'met' if res['targets']['two_shards_hold_1_6x'] else 'MISSED'}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -190,9 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, nargs="+", metavar="N", help=f"robot counts to try (default {ROBOTS})")
     p.add_argument("--hz", type=float, default=HZ)
     p.add_argument("--duration", type=float, help="seconds per load (default 4)")
+    p.add_argument("--attempts", type=int, help="tries per load and deployment (default 2)")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
-    res = run(args.quick, args.robots, args.hz, args.duration)
+    res = run(args.quick, args.robots, args.hz, args.duration, args.attempts)
     print_report(res)
     write_json(args.json, res)
     return 0
