@@ -291,10 +291,42 @@ def format_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def compare_with_c(lib: Any, scale: Scale) -> dict[str, dict[str, Any]]:
+    """Our LWPR against the C library on the LWPR workloads (bench/lwpr_c.py: same streams,
+    alternating blocks, CPU time, medians)."""
+    from ffcomp.bench import lwpr_c
+
+    out = {}
+    for case in CASES:
+        if case.learner == "lwpr":
+            Xtr, Ytr, Xev, _ = case.data(scale)
+            out[case.workload] = lwpr_c.compare(lib, case.n_in, case.n_out, case.params, Xtr, Ytr, Xev)
+    return out
+
+
+def format_c_table(per: dict[str, dict[str, Any]]) -> str:
+    head = (f"{'LWPR vs C':<13} {'level':<7} {'upd ours':>9} {'C':>7} {'ratio':>6} "
+            f"{'pred ours':>9} {'C':>7} {'ratio':>6}  RFs ours/C  max |Δpred|")
+    lines = [head, "-" * len(head)]
+    for workload, r in per.items():
+        for level in ("call", "kernel"):
+            lines.append(
+                f"{workload:<13} {level:<7} {r[f'update_{level}_ours_us_median']:9.2f} "
+                f"{r[f'update_{level}_c_us_median']:7.2f} {r[f'update_{level}_ratio']:6.2f} "
+                f"{r[f'predict_{level}_ours_us_median']:9.2f} {r[f'predict_{level}_c_us_median']:7.2f} "
+                f"{r[f'predict_{level}_ratio']:6.2f}  {r['model_size_ours']:>4}/{r['model_size_c']:<5} "
+                f"{r['max_abs_prediction_difference']:.3g}")
+    lines.append("µs per call, medians over blocks of thread CPU time; call = from Python (ours: the public "
+                 "method, C: ctypes), kernel = from a numba loop (no Python on either side)")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="ffcomp bench learners", description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small workloads (a few seconds), for smoke tests")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON to FILE")
+    ap.add_argument("--lwpr-c", metavar="LIB", help="the reference LWPR C library, built by you (a liblwpr.so): "
+                    "compare our LWPR with it on both LWPR workloads in this run (see bench/lwpr_c.py)")
     ap.add_argument("--only", metavar="LEARNER", action="append", choices=sorted(REGISTRY),
                     help="run only this learner (repeatable); default: every registered learner")
     args = ap.parse_args(argv)
@@ -310,6 +342,15 @@ def main(argv: list[str]) -> int:
     if uncovered:
         print(f"ffcomp bench learners: no workload defined for learner(s) {', '.join(uncovered)}", file=sys.stderr)
         return 1
+    c_lib = None
+    if args.lwpr_c:
+        from ffcomp.bench import lwpr_c
+
+        try:
+            c_lib = lwpr_c.load(args.lwpr_c)
+        except lwpr_c.CLibraryError as exc:
+            print(f"ffcomp bench learners: --lwpr-c: {exc}", file=sys.stderr)
+            return 1
     scale = QUICK if args.quick else FULL
     machine = machine_note()
     results: dict[str, dict[str, dict[str, Any]]] = {}
@@ -320,8 +361,14 @@ def main(argv: list[str]) -> int:
     print(f"ffcomp bench learners ({'quick' if args.quick else 'full'}) on {machine['cpu_model']}, "
           f"{machine['cpus']} CPUs, load {machine['load_average_1_5_15']}")
     print(format_table(results))
+    vs_c: dict[str, Any] = {"library": None, "note": "not measured: no --lwpr-c LIB given"}
+    if c_lib is not None and "lwpr" in names:
+        vs_c = {"library": str(args.lwpr_c), "workloads": compare_with_c(c_lib, scale)}
+        print(format_c_table(vs_c["workloads"]))
+    else:
+        print(f"reference LWPR C library: {vs_c['note'] if c_lib is None else 'not measured (lwpr not run)'}")
     if args.json:
-        doc = {"learners": results, "machine": machine,
+        doc = {"learners": results, "lwpr_vs_c": vs_c, "machine": machine,
                "scale": {"quick": bool(args.quick), **scale.__dict__}}
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(doc, fh, indent=2)

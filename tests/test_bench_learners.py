@@ -76,3 +76,15 @@ def test_missing_learner_module_fails_loudly(monkeypatch: pytest.MonkeyPatch, tm
     assert bench.main(["--quick", "--json", str(out)]) != 0
     assert "ghost" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_without_the_c_library_the_json_says_so(quick_run: tuple[int, dict, str]) -> None:
+    _, doc, _ = quick_run
+    assert doc["lwpr_vs_c"]["library"] is None and "--lwpr-c" in doc["lwpr_vs_c"]["note"]
+
+
+def test_a_path_that_is_not_the_c_library_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    not_a_library = tmp_path / "liblwpr.so"
+    not_a_library.write_text("not a shared object")
+    assert bench.main(["--quick", "--only", "rls", "--lwpr-c", str(not_a_library)]) == 1
+    assert "not a usable LWPR C library" in capsys.readouterr().err

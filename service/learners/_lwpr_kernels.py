@@ -72,8 +72,17 @@ FIELDS: tuple[tuple[str, str], ...] = (
 @njit(cache=True, nogil=True)
 def layout(N):
     """Offsets of every field of an RF record and the record length (order as in FIELDS)."""
+    return layout_at(N, 0)
+
+
+@njit(cache=True, nogil=True)
+def layout_at(N, base):
+    """The offsets of every field of the RF record that starts at flat index ``base`` of the RF
+    store, and (last) the record length.  The kernels address each RF through these offsets into
+    the flat store instead of taking an array view per RF (a view costs two reference-count
+    updates), so every helper reads ``rec[L[...] + i]`` with ``rec`` the flat store."""
     NN = N * N
-    c = 0
+    c = base
     D = c + N
     M = D + NN
     AL = M + NN
@@ -102,7 +111,7 @@ def layout(N):
     NREG = TRUST + 1
     W = NREG + 1
     LAST = W + 1
-    F = LAST + 1
+    F = LAST + 1 - base
     return (c, D, M, AL, B, HM, MX, VX, U, P, SXY, SSX, BETA, SSY, SS2, LAM, ND, SW, SEC, H,
             RR, S, BETA0, SSP, SE2, TRUST, NREG, W, LAST, F)
 
@@ -171,21 +180,36 @@ def cholesky_upper(A, N):
 
 
 @njit(cache=True, nogil=True)
-def _activation(rec, o_c, o_d, xn, xc, N, kern, d_diagonal):
-    """(w, dw/dq, d²w/dq²) of one RF at the normalised input xn; xc is scratch.
+def _distances(rec, base0, F, N, num, xn, xc, d_diagonal, out, o_out, stride):
+    """q = (xn − c)ᵀ D (xn − c) of the ``num`` RFs whose records start at base0, base0 + F, …
+    into out[o_out + k·stride]; xc is scratch.
 
-    The reference always forms the dense quadratic form.  When D is known to be diagonal
-    (diag_only with a diagonal init_D, so off-diagonal entries stay exactly 0) the skipped
-    terms are exact zeros, and the O(N) form below gives bit-identical results."""
-    for i in range(N):
-        xc[i] = xn[i] - rec[o_c + i]
-    dist = 0.0
+    One loop per metric form, chosen once (a per-RF test kept the loop from being compiled
+    tightly).  The reference always forms the dense quadratic form.  When D is known to be
+    diagonal (diag_only with a diagonal init_D, so off-diagonal entries stay exactly 0) the
+    skipped terms are exact zeros, and the O(N) form gives bit-identical results."""
     if d_diagonal:
-        for j in range(N):
-            dist += xc[j] * (rec[o_d + j + j * N] * xc[j])
+        for k in range(num):
+            b = base0 + k * F
+            dist = 0.0
+            for j in range(N):
+                z = xn[j] - rec[b + j]
+                dist += z * (rec[b + N + j + j * N] * z)
+            out[o_out + k * stride] = dist
     else:
-        for j in range(N):
-            dist += xc[j] * _dot(rec, o_d + j * N, xc, 0, N)
+        for k in range(num):
+            b = base0 + k * F
+            for i in range(N):
+                xc[i] = xn[i] - rec[b + i]
+            dist = 0.0
+            for j in range(N):
+                dist += xc[j] * _dot(rec, b + N + j * N, xc, 0, N)
+            out[o_out + k * stride] = dist
+
+
+@njit(cache=True, nogil=True)
+def _weight(dist, kern):
+    """(w, dw/dq, d²w/dq²) of an RF at distance q = dist."""
     if kern == KERNEL_GAUSSIAN:
         w = math.exp(-0.5 * dist)
         return w, -0.5 * w, 0.25 * w
@@ -428,14 +452,14 @@ def _update_distance_metric(rec, L, w, dwdq, ddwdqdq, e_cv, e, xn, N, fp, diag_o
     penalty = fp[FP_PENALTY] / N
     lam0 = rec[LAM]
     for i in range(nR):
-        derivOk[i] = rec[ND + i] * (1.0 - lam0) > 0.1
-    if not derivOk[0]:
+        derivOk[i] = 1.0 if rec[ND + i] * (1.0 - lam0) > 0.1 else 0.0
+    if derivOk[0] == 0.0:
         return
     e2 = e * e
     e_cv2 = e_cv * e_cv
     h = 0.0
     for i in range(nR):
-        if derivOk[i]:
+        if derivOk[i] != 0.0:
             h += rec[S + i] * rec[S + i] / rec[SS2 + i]
     h *= w
     W = rec[SW]  # already contains this sample's w
@@ -453,7 +477,7 @@ def _update_distance_metric(rec, L, w, dwdq, ddwdqdq, e_cv, e, xn, N, fp, diag_o
 
     dJ1dw = -E / W + e_cv2
     for i in range(nR):
-        if derivOk[i]:
+        if derivOk[i] != 0.0:
             Ps[i] = rec[S + i] / rec[SS2 + i]
             Pse[i] = e * Ps[i]
             dJ1dw -= 2.0 * Pse[i] * rec[H + i] + 2.0 * Ps[i] * Ps[i] * rec[RR + i]
@@ -536,7 +560,7 @@ def _update_distance_metric(rec, L, w, dwdq, ddwdqdq, e_cv, e, xn, N, fp, diag_o
                 rec[D + i + j * N] = _dot(rec, M + i * N, rec, M + j * N, j + 1)
 
     for i in range(nR):
-        if derivOk[i]:
+        if derivOk[i] != 0.0:
             lam = rec[LAM + i]
             sv = rec[S + i]
             rec[H + i] = lam * rec[H + i] + (w / (1 - h)) * sv * e_cv * transMul
@@ -590,7 +614,7 @@ def update(x, y, data, ist, fp, ws):
     ws = ws[n_out:]
     NN = N * N
     L = layout(N)
-    TRUST, NREG, LAM, ND, D, W, LAST = L[25], L[26], L[15], L[16], L[1], L[27], L[28]
+    TRUST, D, LAST, F = L[25], L[1], L[28], L[29]
     o_ni, o_no, o_id, o_im, o_ia, _ = fp_offsets(N, n_out)
     kern = int(fp[FP_KERNEL])
     d_diagonal = fp[FP_D_DIAGONAL] != 0.0
@@ -623,7 +647,8 @@ def update(x, y, data, ist, fp, ws):
     dJ2dM = ws[o + 2 * NN:o + 3 * NN]
     ddwdMdM = ws[o + 3 * NN:o + 4 * NN]
     ddJ2dMdM = ws[o + 4 * NN:o + 5 * NN]
-    derivOk = np.empty(N, dtype=np.bool_)
+    derivOk = ws[o + 5 * NN:o + 5 * NN + N]  # flags as 0.0 / 1.0
+    rec = data.reshape(data.size)  # the flat RF store, addressed through layout_at
 
     for i in range(N):
         xn[i] = x[i] / fp[o_ni + i]
@@ -640,9 +665,13 @@ def update(x, y, data, ist, fp, ws):
         ind_sec = -1
         yp = 0.0
         sum_w = 0.0
+        # every RF's distance first, parked in its w field (each is overwritten below)
+        base0 = d * capacity * F
+        _distances(rec, base0, F, N, num, xn, xc, d_diagonal, rec, base0 + L[27], F)
         for k in range(num):
-            rec = data[d, k]
-            w, dwdq, ddwdqdq = _activation(rec, L[0], D, xn, xc, N, kern, d_diagonal)
+            Lk = layout_at(N, base0 + k * F)
+            W, LAST = Lk[27], Lk[28]
+            w, dwdq, ddwdqdq = _weight(rec[W], kern)
             if w > w_sec:
                 if w > w_max:
                     ind_sec = ind_max
@@ -654,20 +683,21 @@ def update(x, y, data, ist, fp, ws):
                     w_sec = w
             if w > 0.001:
                 rec[W] = w
-                ymz = _update_means(rec, L, xn, yn, w, xmz, N)
-                yp_n, e_cv_R, e = _update_regression(rec, L, xmz, ymz, w, N, xres, yres, e_cv,
+                ymz = _update_means(rec, Lk, xn, yn, w, xmz, N)
+                yp_n, e_cv_R, e = _update_regression(rec, Lk, xmz, ymz, w, N, xres, yres, e_cv,
                                                      ytarget, xu)
-                if rec[TRUST] != 0.0:
+                if rec[Lk[25]] != 0.0:
                     yp += w * yp_n
                     sum_w += w
                 if update_D:
-                    _update_distance_metric(rec, L, w, dwdq, ddwdqdq, e_cv_R, e, xn, N, fp,
+                    _update_distance_metric(rec, Lk, w, dwdq, ddwdqdq, e_cv_R, e, xn, N, fp,
                                             diag_only, meta, derivOk, Ps, Pse, dwdM, dJ2dM,
                                             ddwdMdM, ddJ2dMdM, dx)
-                _check_add_projection(rec, L, N, fp)
-                for i in range(int(rec[NREG])):
-                    rec[ND + i] = rec[ND + i] * rec[LAM + i] + 1
-                    rec[LAM + i] = tau * rec[LAM + i] + final_lambda * (1.0 - tau)
+                _check_add_projection(rec, Lk, N, fp)
+                ND_k, LAM_k = Lk[16], Lk[15]
+                for i in range(int(rec[Lk[26]])):
+                    rec[ND_k + i] = rec[ND_k + i] * rec[LAM_k + i] + 1
+                    rec[LAM_k + i] = tau * rec[LAM_k + i] + final_lambda * (1.0 - tau)
                 rec[LAST] = t
             else:
                 rec[W] = 0.0
@@ -726,16 +756,21 @@ def _predict(x, data, ist, fp, y, conf, max_w, want_conf):
         return False
     cutoff = fp[FP_CUTOFF]
     L = layout(N)
-    c, D, MX, U, P, BETA, SS2, ND, SW, SEC = (L[0], L[1], L[6], L[8], L[9], L[12], L[14],
-                                              L[16], L[17], L[18])
-    BETA0, SSP, TRUST, NREG = L[22], L[23], L[25], L[26]
     o_ni, o_no, _, _, _, _ = fp_offsets(N, n_out)
     kern = int(fp[FP_KERNEL])
     d_diagonal = fp[FP_D_DIAGONAL] != 0.0
-    xn = np.empty(N)
-    xc = np.empty(N)
-    xu = np.empty(N)
-    s = np.empty(N)
+    num_max = 0
+    for d in range(n_out):
+        num_max = max(num_max, ist[d, IST_NUM])
+    # one allocation (not in the model: predict may run in several threads at once)
+    scratch = np.empty(4 * N + num_max)
+    xn = scratch[0:N]
+    xc = scratch[N:2 * N]
+    xu = scratch[2 * N:3 * N]
+    s = scratch[3 * N:4 * N]
+    rec = data.reshape(data.size)
+    capacity = data.shape[1]
+    F = L[29]
     for i in range(N):
         xn[i] = x[i] / fp[o_ni + i]
     for d in range(n_out):
@@ -744,9 +779,15 @@ def _predict(x, data, ist, fp, y, conf, max_w, want_conf):
         sum_w = 0.0
         sum_wyy = 0.0
         sum_conf = 0.0
-        for k in range(ist[d, IST_NUM]):
-            rec = data[d, k]
-            w, _dwdq, _dd = _activation(rec, c, D, xn, xc, N, kern, d_diagonal)
+        base0 = d * capacity * F
+        num = ist[d, IST_NUM]
+        _distances(rec, base0, F, N, num, xn, xc, d_diagonal, scratch, 4 * N, 1)
+        for k in range(num):
+            Lk = layout_at(N, base0 + k * F)
+            c, D, MX, U, P, BETA, SS2, ND, SW, SEC = (Lk[0], Lk[1], Lk[6], Lk[8], Lk[9], Lk[12],
+                                                      Lk[14], Lk[16], Lk[17], Lk[18])
+            BETA0, SSP, TRUST, NREG = Lk[22], Lk[23], Lk[25], Lk[26]
+            w, _dwdq, _dd = _weight(scratch[4 * N + k], kern)
             if w > wmax:
                 wmax = w
             if w > cutoff and rec[TRUST] != 0.0:
@@ -797,4 +838,4 @@ def predict_conf(x, data, ist, fp, out):
 
 def workspace_size(n_in: int, n_out: int) -> int:
     """update's ws: the returned blend per output, then scratch vectors and matrices."""
-    return n_out + 10 * n_in + 5 * n_in * n_in
+    return n_out + 11 * n_in + 5 * n_in * n_in

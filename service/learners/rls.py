@@ -54,6 +54,7 @@ from typing import Any
 
 import numba
 import numpy as np
+from numba import types
 
 from ffcomp.service.errors import ConfigError, InputError, StateError
 from ffcomp.service.learners.base import Learner, check_int, check_number, check_positive
@@ -66,7 +67,7 @@ _MASK64 = (1 << 64) - 1
 MAX_ABS = 1e100
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _splitmix_uniform(rng: np.ndarray) -> float:
     """One U(−1, 1) draw from a splitmix64 stream; rng[0] is its 64-bit state (advanced)."""
     s = rng[0] + np.uint64(0x9E3779B97F4A7C15)
@@ -79,7 +80,7 @@ def _splitmix_uniform(rng: np.ndarray) -> float:
     return 2.0 * u - 1.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _too_large(x: np.ndarray, y: np.ndarray) -> bool:
     for v in x:
         if abs(v) > MAX_ABS:
@@ -90,7 +91,7 @@ def _too_large(x: np.ndarray, y: np.ndarray) -> bool:
     return False
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _regressor(x: np.ndarray, noise: float, rng: np.ndarray, phi: np.ndarray) -> None:
     n = x.shape[0]
     for i in range(n):
@@ -98,7 +99,7 @@ def _regressor(x: np.ndarray, noise: float, rng: np.ndarray, phi: np.ndarray) ->
     phi[n] = 1.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _apply_gain(W: np.ndarray, y: np.ndarray, phi: np.ndarray, g: np.ndarray) -> None:
     """w_o ← w_o + (y_o − w_oᵀφ)·g, with the a-priori error (old weights)."""
     m = phi.shape[0]
@@ -110,10 +111,10 @@ def _apply_gain(W: np.ndarray, y: np.ndarray, phi: np.ndarray, g: np.ndarray) ->
             W[o, j] += e * g[j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _update_exponential(
     P: np.ndarray, W: np.ndarray, x: np.ndarray, y: np.ndarray, lam: float, noise: float,
-    rng: np.ndarray, trace_max: float, phi: np.ndarray, u: np.ndarray,
+    rng: np.ndarray, trace_max: float, phi: np.ndarray, u: np.ndarray, g: np.ndarray,
 ) -> int:
     """OTL's step in place on P and W. Returns 1 if the trace backstop suppressed forgetting,
     0 otherwise, −1 (and changes nothing) if the sample is too large to process."""
@@ -139,7 +140,9 @@ def _update_exponential(
     if not ((tr - uu / (lam + r)) / lam <= trace_max):
         lam_eff = 1.0
         skipped = 1
-    g = u / (lam_eff + r)
+    den = lam_eff + r
+    for i in range(m):
+        g[i] = u[i] / den
     _apply_gain(W, y, phi, g)
     for i in range(m):
         for j in range(i, m):
@@ -149,7 +152,7 @@ def _update_exponential(
     return skipped
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _update_regularised(
     R: np.ndarray, W: np.ndarray, x: np.ndarray, y: np.ndarray, lam: float, prior: float,
     noise: float, rng: np.ndarray, phi: np.ndarray, L: np.ndarray, g: np.ndarray,
@@ -194,16 +197,54 @@ def _update_regularised(
     return 0
 
 
-@numba.njit(cache=True)
-def _rls_predict(W: np.ndarray, x: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _finite(v: np.ndarray) -> bool:
+    for i in range(v.shape[0]):
+        if not math.isfinite(v[i]):
+            return False
+    return True
+
+
+# The public kernels compile once, eagerly, for exactly these types (like the LWPR kernels): a
+# sample is any 1-D float64 array, the model's arrays are as allocated. Anything else raises
+# TypeError and the caller takes the checked path.
+_SAMPLE = types.Array(types.float64, 1, "A", readonly=True)
+_MAT = types.float64[:, ::1]
+_VEC = types.float64[::1]
+# params: lam, delta (the prior), noise, trace_max, regularised (1.0) or exponential (0.0)
+(PAR_LAM, PAR_DELTA, PAR_NOISE, PAR_TRACE_MAX, PAR_REGULARISED) = range(5)
+
+
+@numba.njit(types.boolean(_SAMPLE, _MAT, _VEC), cache=True, nogil=True)
+def predict_into(x: np.ndarray, W: np.ndarray, out: np.ndarray) -> bool:
+    """out = W·[x; 1]; False (nothing written) if x has the wrong length or is not finite."""
     n_out, m = W.shape
-    out = np.empty(n_out)
+    if x.shape[0] != m - 1 or out.shape[0] != n_out or not _finite(x):
+        return False
     for o in range(n_out):
         acc = W[o, m - 1]
         for j in range(m - 1):
             acc += W[o, j] * x[j]
         out[o] = acc
-    return out
+    return True
+
+
+@numba.njit(types.int64(_SAMPLE, _SAMPLE, _MAT, _MAT, types.uint64[::1], _VEC, _MAT, _MAT), cache=True, nogil=True)
+def update(x: np.ndarray, y: np.ndarray, M: np.ndarray, W: np.ndarray, rng: np.ndarray, par: np.ndarray,
+           L: np.ndarray, scratch: np.ndarray) -> int:
+    """One sample in place (M is R or P by mode; L and scratch rows are work space). Returns the
+    mode's status (0, or 1: the trace backstop suppressed forgetting), −1 (nothing changed) if the
+    sample is too large, −2 (nothing changed) if it has the wrong length or is not finite."""
+    n_out, m = W.shape
+    if x.shape[0] != m - 1 or y.shape[0] != n_out or not (_finite(x) and _finite(y)):
+        return -2
+    phi, a, b = scratch[0], scratch[1], scratch[2]
+    if par[PAR_REGULARISED] != 0.0:
+        return _update_regularised(M, W, x, y, par[PAR_LAM], par[PAR_DELTA], par[PAR_NOISE], rng, phi, L, a)
+    return _update_exponential(M, W, x, y, par[PAR_LAM], par[PAR_NOISE], rng, par[PAR_TRACE_MAX], phi, a, b)
+
+
+_F64 = np.dtype(np.float64)
 
 
 class RLS(Learner):
@@ -252,9 +293,9 @@ class RLS(Learner):
         m = self.n_in + 1
         self._trace_max = tmf * m / self.delta
         self._regularised = forgetting == "regularised"
-        # scratch vectors/matrix for the kernels (never part of the state)
-        self._phi = np.empty(m)
-        self._g = np.empty(m)
+        self._par = np.array([self.lam, self.delta, self.noise, self._trace_max, float(self._regularised)])
+        # work space of the update kernel (never part of the state)
+        self._scratch = np.zeros((3, m))
         self._L = np.zeros((m, m))
         self.reset()
 
@@ -305,25 +346,45 @@ class RLS(Learner):
         return self._W.copy()
 
     # ------------------------------------------------------------------ hooks
+    # The public calls take a fast path, as LWPR's do: a float64 ndarray goes straight to the
+    # kernel, which checks length and finiteness and refuses before touching anything; other
+    # input, or input the kernel refuses, goes through the base class checks (InputError).
+    def predict(self, x: Any) -> np.ndarray:
+        out = np.empty(self.n_out)
+        if type(x) is np.ndarray and x.dtype is _F64:
+            try:
+                if predict_into(x, self._W, out):
+                    return out
+            except TypeError:  # e.g. 2-D: numba has no specialisation for it
+                pass
+        if not predict_into(self._check(x, self.n_in, "x"), self._W, out):
+            raise InputError("x must be finite")  # not reached: _check raised
+        return out
+
     def _predict(self, x: np.ndarray) -> np.ndarray:
-        return _rls_predict(self._W, x)
+        return self.predict(x)
 
     def _predict_std(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _rls_predict(self._W, x), np.zeros(self.n_out)
+        return self.predict(x), np.zeros(self.n_out)
 
-    def _update(self, x: np.ndarray, y: np.ndarray) -> None:
-        if self._regularised:
-            status = _update_regularised(
-                self._M, self._W, x, y, self.lam, self.delta, self.noise, self._rng, self._phi, self._L, self._g
-            )
-        else:
-            status = _update_exponential(
-                self._M, self._W, x, y, self.lam, self.noise, self._rng, self._trace_max, self._phi, self._g
-            )
+    def update(self, x: Any, y: Any) -> None:
+        status = -2
+        if type(x) is np.ndarray and x.dtype is _F64 and type(y) is np.ndarray and y.dtype is _F64:
+            try:
+                status = update(x, y, self._M, self._W, self._rng, self._par, self._L, self._scratch)
+            except TypeError:
+                pass
+        if status == -2:
+            xa, ya = self._check(x, self.n_in, "x"), self._check(y, self.n_out, "y")
+            status = update(xa, ya, self._M, self._W, self._rng, self._par, self._L, self._scratch)
         if status < 0:
-            raise InputError(f"rls: |x| and |y| must be <= {MAX_ABS:g}, got x={x.tolist()}, y={y.tolist()}")
+            raise InputError(f"rls: |x| and |y| must be <= {MAX_ABS:g}, got x={np.asarray(x).tolist()}, "
+                             f"y={np.asarray(y).tolist()}")
         self._n_guarded += status
         self._n_samples += 1
+
+    def _update(self, x: np.ndarray, y: np.ndarray) -> None:
+        self.update(x, y)
 
     def _get_data(self) -> dict[str, Any]:
         return {
