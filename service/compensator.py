@@ -36,6 +36,7 @@ from ffcomp.service.errors import ConfigError, InputError, StateError
 from ffcomp.service.guard import GUARD_WINDOW_MIN, HarmGuard
 from ffcomp.service.learners import Learner, from_state, make
 from ffcomp.service.learners.base import check_positive_array
+from ffcomp.service.learners.rls import MAX_ABS as RLS_MAX_ABS
 
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
@@ -202,6 +203,8 @@ class Compensator:
         self._good: tuple[Learner, Learner | None] | None = None
         """copies of learner and residual taken while they predicted finite values (never mutated:
         a restore copies them again, so copies of the compensator may share them)"""
+        self._steps = _CompiledSteps.for_compensator(self)
+        """the compiled predict and learn steps, or None (the learner has none): Python path"""
 
     def copy(self) -> "Compensator":
         """A copy that shares nothing mutable with this one (settings and bound vectors are never
@@ -211,6 +214,8 @@ class Compensator:
         out.residual = self.residual.copy() if self.residual is not None else None
         out.guard = self.guard.copy() if self.guard is not None else None
         out._stats = self._stats.copy()
+        if self._steps is not None:
+            out._steps = self._steps.copy()
         return out
 
     def _model(self, x: np.ndarray) -> np.ndarray:
@@ -266,6 +271,11 @@ class Compensator:
 
         Bit for bit the same numbers: the same IEEE operations element by element (x * out_bound,
         the same left-to-right sum for the finiteness test, clip, v_des + Δv)."""
+        steps = self._steps
+        if steps is not None and self.trained and type(state) is np.ndarray and state.dtype is _F64:
+            out = steps.predict(self, state)
+            if out is not None:
+                return out
         s = self.settings
         n = s.n_axes
         v_des = state.tolist()[:n]
@@ -290,7 +300,23 @@ class Compensator:
         return lab, err
 
     def learn(self, state: Any, delta_v_applied: Any, v_meas: Any) -> LearnResult:
-        """Learn from one executed command: its state s(t), the Δv applied at t, and v_meas(t+τ)."""
+        """Learn from one executed command: its state s(t), the Δv applied at t, and v_meas(t+τ).
+
+        One compiled call (service/compensator_kernels.py, the GIL released) where it can: a
+        learning compensator with compiled steps, float64 arrays, a finite prediction, and not a
+        sample at which the last good state is copied. Otherwise, and whenever that call declines,
+        the Python path below, which computes the same numbers bit for bit."""
+        steps = self._steps
+        if (steps is not None and not self.frozen and self._stats.n_learned % GOOD_EVERY != 0
+                and type(state) is np.ndarray and state.dtype is _F64
+                and type(delta_v_applied) is np.ndarray and delta_v_applied.dtype is _F64
+                and type(v_meas) is np.ndarray and v_meas.dtype is _F64):
+            res = steps.learn(self, state, delta_v_applied, v_meas)
+            if res is not None:
+                return res
+        return self._learn_python(state, delta_v_applied, v_meas)
+
+    def _learn_python(self, state: Any, delta_v_applied: Any, v_meas: Any) -> LearnResult:
         s = self.settings
         st = _checked(state, s.n_in, "state")
         dva = _checked(delta_v_applied, s.n_axes, "delta_v_applied")
@@ -484,3 +510,98 @@ class Compensator:
 
 def _checked(v: Any, n: int, what: str) -> np.ndarray:
     return Learner._check(v, n, what)
+
+
+_F64 = np.dtype(np.float64)
+
+
+class _CompiledSteps:
+    """The compiled predict and learn steps of a compensator whose learner is LWPR (with or
+    without the RLS residual); see service/compensator_kernels.py. Holds the constants of the
+    calls; the model's arrays are read from the compensator at each call, so a learner that grew,
+    was reset or restored is always the one used."""
+
+    def __init__(self, ck: Any, comp: Compensator) -> None:
+        s = comp.settings
+        n, n_in = s.n_axes, s.n_in
+        self.ck = ck
+        o_ib, o_ob, o_ec, o_k, size = ck.cp_offsets(n_in, n)
+        cp = np.zeros(size)
+        cp[ck.CP_N_AXES] = n
+        cp[ck.CP_ZERO_RULE] = s.zero_if_v_des_zero
+        cp[ck.CP_GUARD] = comp.guard is not None
+        cp[ck.CP_RESIDUAL] = comp.residual is not None
+        if comp.guard is not None:
+            cp[ck.CP_BETA], cp[ck.CP_Z], cp[ck.CP_CORRELATION] = comp.guard.beta, comp.guard.z, comp.guard.correlation
+        cp[o_ib:o_ob] = comp._in_bounds
+        cp[o_ob:o_ec] = comp._out_bounds
+        cp[o_ec:o_k] = comp._err_clip
+        cp[o_k:size] = comp._k
+        self.cp = cp
+        self.n = n
+        m = n_in + 1
+        # stand-ins for an absent residual or guard (the kernels never touch them then)
+        self.no_residual = (np.zeros((m, m)), np.zeros((n, m)), np.zeros(1, dtype=np.uint64), np.zeros(5),
+                            np.zeros((m, m)), np.zeros((3, m)))
+        self.no_guard = tuple(np.zeros(n) for _ in range(5))
+        self.out_r = np.zeros(2)
+
+    @classmethod
+    def for_compensator(cls, comp: Compensator) -> "_CompiledSteps | None":
+        if comp.learner.name != "lwpr" or (comp.residual is not None and comp.residual.name != "rls"):
+            return None
+        from ffcomp.service import compensator_kernels  # compiled once; only LWPR users load it
+
+        return cls(compensator_kernels, comp)
+
+    def copy(self) -> "_CompiledSteps":
+        out = copy.copy(self)
+        out.out_r = np.zeros(2)  # the only array a call writes
+        return out
+
+    def predict(self, comp: Compensator, state: np.ndarray) -> tuple[list[float], list[float], bool] | None:
+        ck, n, lrn = self.ck, self.n, comp.learner
+        rW = comp.residual._W if comp.residual is not None else self.no_residual[1]
+        gain = comp.guard.gain if comp.guard is not None else self.no_guard[4]
+        out = np.empty(2 * n)
+        try:
+            status = ck.predict_step(state, lrn._data, lrn._ist, lrn._fp, rW, self.cp, gain, out)
+        except TypeError:  # e.g. a 2-D state: numba has no specialisation for it
+            return None
+        if status == ck.REFUSED:
+            return None
+        vals = out.tolist()
+        if status == ck.DONE:
+            return vals[:n], vals[n:], True
+        if status == ck.NONFINITE:
+            comp._stats.n_nonfinite += 1  # never send a non-finite Δv
+        return [0.0] * n, vals[n:], False
+
+    def learn(self, comp: Compensator, state: np.ndarray, dva: np.ndarray, vm: np.ndarray) -> LearnResult | None:
+        ck, n, lrn, st = self.ck, self.n, comp.learner, comp._stats
+        r, g = comp.residual, comp.guard
+        res = (r._M, r._W, r._rng, r._par, r._L, r._scratch) if r is not None else self.no_residual
+        gs = (g.s_ee, g.s_ep, g.s_pp, g.weight, g.gain) if g is not None else self.no_guard
+        lab, err, out_r = np.empty(n), np.empty(n), self.out_r
+        a = 1.0 / min(st.err_count + 1, _ERR_WINDOW)
+        try:
+            status = ck.learn_step(state, dva, vm, lrn._data, lrn._ist, lrn._fp, lrn._ws, *res, self.cp, a,
+                                   st.err_ms, st.error_clipped, st.label_clipped, st.prediction_clipped, *gs,
+                                   lab, err, out_r)
+        except TypeError:  # e.g. a 2-D array: the Python path names the problem
+            return None
+        if status == ck.NONFINITE or status == ck.REFUSED:
+            return None  # nothing changed: the Python path restores the model or raises
+        lrn._n_samples += 1  # as LWPR.update: count, keep one free RF slot
+        if out_r[1] >= lrn._data.shape[1] and lrn._data.shape[1] < lrn.max_rfs:
+            lrn._grow()
+        if status == ck.RESIDUAL_REFUSED:
+            raise InputError(f"rls: the residual refused the sample (|x| or |y| beyond {RLS_MAX_ABS:g})")
+        if r is not None:
+            r._n_guarded += int(out_r[0])
+            r._n_samples += 1
+        st.n_learned += 1
+        st.err_count += 1
+        if g is not None:
+            g.gain_list = g.gain.tolist()
+        return LearnResult(lab, err, True, False)

@@ -1,0 +1,138 @@
+"""The compiled predict and learn steps (service/compensator_kernels.py) against the Python path.
+
+Recordings replay bit for bit, so the compiled steps must give exactly the Python path's numbers:
+two compensators, one on each path, get the same stream (signed zeros, v_des = 0, errors and labels
+beyond their clips, freezes, a non-finite model), and every reply, label, error and the final state
+must agree to the bit.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from ffcomp.service.compensator import Compensator, CompensatorSettings
+from ffcomp.service.learners import make
+from ffcomp.service.learners._lwpr_kernels import field_slices
+
+SSL_LIKE: dict[str, Any] = {
+    "n_axes": 3, "use_acc": True, "input_bounds": [2.0, 2.0, 10.0, 3.0, 3.0, 50.0],
+    "output_bounds": [1.0, 1.0, 5.0], "error_clip": [1.0, 1.0, 5.0], "k": 1.0, "min_samples": 40,
+    "guard": True, "guard_window": 60.0, "guard_z": 2.0, "residual_lam": 0.995,
+}
+LWPR_PARAMS = {"init_D": 50.0, "w_gen": 0.1, "init_alpha": 250.0, "meta": True, "final_lambda": 0.9999}
+
+VARIANTS = {
+    "ssl_preset_like": {},
+    "no_guard_no_residual": {"guard": False, "residual_lam": 0.0},
+    "guard_only_no_zero_rule": {"residual_lam": 0.0, "zero_if_v_des_zero": False, "k": [0.5, 1.0, 1.5]},
+}
+
+
+def pair(**overrides: Any) -> tuple[Compensator, Compensator]:
+    s = CompensatorSettings.from_dict({**SSL_LIKE, **overrides})
+    compiled = Compensator(make("lwpr", s.n_in, s.n_axes, **LWPR_PARAMS), s)
+    python = Compensator(make("lwpr", s.n_in, s.n_axes, **LWPR_PARAMS), s)
+    python._steps = None
+    assert compiled._steps is not None
+    return compiled, python
+
+
+def stream(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(state, Δv applied, v_meas): smooth motion with signed zeros, stops and wild measurements."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        t = 0.01 * i
+        v = np.array([0.8 * np.sin(t), 0.6 * np.cos(0.7 * t), 2.0 * np.sin(0.3 * t)])
+        a = np.array([0.8 * np.cos(t), -0.42 * np.sin(0.7 * t), 0.6 * np.cos(0.3 * t)])
+        kind = i % 17
+        if kind == 3:
+            v[:] = 0.0
+        elif kind == 5:
+            v[:] = -0.0
+        elif kind == 7:
+            v[1] = -0.0
+            a[0] = -0.0
+        dv = rng.normal(0.0, 0.05, 3)
+        if kind == 9:
+            dv[2] = -0.0
+        vm = v + 0.1 * v + 0.05 + rng.normal(0.0, 0.01, 3)
+        if kind == 11:
+            vm += np.array([3.0, -3.0, 20.0])  # beyond error_clip: clipped errors and labels
+        if kind == 13:
+            vm = v.copy()  # zero error, exactly
+        out.append((np.concatenate([v, a]), dv, vm))
+    return out
+
+
+def bits(x: Any) -> bytes:
+    return np.asarray(x, dtype=np.float64).tobytes()
+
+
+def state_bytes(comp: Compensator) -> bytes:
+    return msgpack.packb(comp.get_state(), use_bin_type=True)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
+    compiled, python = pair(**VARIANTS[variant])
+    for i, (state, dv, vm) in enumerate(stream(1300, seed=len(variant))):
+        if i in (600, 640):  # frozen for a while: predicts go on, nothing is learned
+            compiled.freeze() if i == 600 else compiled.unfreeze()
+            python.freeze() if i == 600 else python.unfreeze()
+        a, b = compiled.predict_lists(state), python.predict_lists(state)
+        assert (bits(a[0]), bits(a[1]), a[2]) == (bits(b[0]), bits(b[1]), b[2]), i
+        ra, rb = compiled.learn(state, dv, vm), python.learn(state, dv, vm)
+        assert (bits(ra.label), bits(ra.error), ra.learned, ra.restored) == \
+            (bits(rb.label), bits(rb.error), rb.learned, rb.restored), i
+        assert compiled.guard is None or compiled.guard.gain_list == python.guard.gain_list
+    assert compiled.trained and compiled.learner.model_size > 3
+    assert state_bytes(compiled) == state_bytes(python)
+    assert compiled.summary() == python.summary()
+
+
+def test_a_copy_and_a_restored_compensator_keep_their_compiled_steps() -> None:
+    compiled, python = pair()
+    data = stream(700, seed=3)
+    for state, dv, vm in data[:500]:
+        compiled.learn(state, dv, vm)
+        python.learn(state, dv, vm)
+    copied = compiled.copy()
+    restored = Compensator.from_state(compiled.get_state())
+    assert copied._steps is not None and restored._steps is not None
+    for state, dv, vm in data[500:]:
+        expect = python.learn(state, dv, vm)
+        for comp in (compiled, copied, restored):
+            got = comp.learn(state, dv, vm)
+            assert bits(got.label) == bits(expect.label)
+            assert comp.predict_lists(state) == python.predict_lists(state)
+    assert state_bytes(copied) == state_bytes(restored) == state_bytes(python)
+
+
+def test_a_model_gone_non_finite_is_restored_on_either_path() -> None:
+    compiled, python = pair()
+    data = stream(620, seed=5)
+    for state, dv, vm in data[:550]:
+        compiled.learn(state, dv, vm)
+        python.learn(state, dv, vm)
+    beta0 = field_slices(6)["beta0"][0]
+    for comp in (compiled, python):  # poison every receptive field's offset on the first axis
+        comp.learner._data[0, :, beta0] = np.inf
+    for state, dv, vm in data[550:]:
+        ra, rb = compiled.learn(state, dv, vm), python.learn(state, dv, vm)
+        assert (ra.restored, bits(ra.label)) == (rb.restored, bits(rb.label))
+    assert compiled.summary()["restored_nonfinite"] == python.summary()["restored_nonfinite"] >= 1
+    assert state_bytes(compiled) == state_bytes(python)
+
+
+def test_bad_input_takes_the_python_path_and_is_refused_alike() -> None:
+    compiled, _ = pair()
+    before = state_bytes(compiled)
+    for state, dv, vm in ((np.full(6, np.nan), np.zeros(3), np.zeros(3)), (np.zeros(5), np.zeros(3), np.zeros(3)),
+                          (np.zeros(6), np.zeros(3), np.array([np.inf, 0.0, 0.0]))):
+        with pytest.raises(ValueError):
+            compiled.learn(state, dv, vm)
+    assert state_bytes(compiled) == before
