@@ -63,11 +63,8 @@ def _np_max(a, b):
 
 @njit(cache=True, nogil=True)
 def _np_min(a, b):
-    if a != a:
-        return a
-    if b != b:
-        return b
-    return a if a < b else b
+    # exact, signed zeros and NaN included: a tie returns b, a NaN comes back with its sign
+    return -_np_max(-a, -b)
 
 
 @njit(cache=True, nogil=True)
@@ -77,17 +74,23 @@ def _clip_scalar_bounds(x, lo, hi):
 
 
 @njit(cache=True, nogil=True)
+def _add_residual(rW, x, slow, p):
+    """p = slow + residual(x) (RLS: W·[x; 1])."""
+    n_out, m = rW.shape
+    for o in range(n_out):
+        acc = rW[o, m - 1]
+        for j in range(m - 1):
+            acc += rW[o, j] * x[j]
+        p[o] = slow[o] + acc
+
+
+@njit(cache=True, nogil=True)
 def _model(x, data, ist, fp, rW, residual, y):
     """y = learner(x) (+ residual(x)); False if the learner refuses x."""
     if not K.predict_mean(x, data, ist, fp, y):
         return False
     if residual:
-        n_out, m = rW.shape
-        for o in range(n_out):
-            acc = rW[o, m - 1]
-            for j in range(m - 1):
-                acc += rW[o, j] * x[j]
-            y[o] = y[o] + acc
+        _add_residual(rW, x, y, y)
     return True
 
 
@@ -209,15 +212,11 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
         y[i] = lab[i] / cp[o_ob + i]
     if not K.predict_mean(x, data, ist, fp, slow):
         return REFUSED
-    for i in range(n):
-        p[i] = slow[i]
     if residual:
-        m = rW.shape[1]
-        for o in range(n):
-            acc = rW[o, m - 1]
-            for j in range(m - 1):
-                acc += rW[o, j] * x[j]
-            p[o] = slow[o] + acc
+        _add_residual(rW, x, slow, p)
+    else:
+        for i in range(n):
+            p[i] = slow[i]
     for i in range(n):
         if not math.isfinite(p[i]):
             return NONFINITE

@@ -94,12 +94,16 @@ def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
     assert compiled.summary() == python.summary()
 
 
+def learn_all(comps: tuple[Compensator, ...], rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
+    for state, dv, vm in rows:
+        for comp in comps:
+            comp.learn(state, dv, vm)
+
+
 def test_a_copy_and_a_restored_compensator_keep_their_compiled_steps() -> None:
     compiled, python = pair()
     data = stream(700, seed=3)
-    for state, dv, vm in data[:500]:
-        compiled.learn(state, dv, vm)
-        python.learn(state, dv, vm)
+    learn_all((compiled, python), data[:500])
     copied = compiled.copy()
     restored = Compensator.from_state(compiled.get_state())
     assert copied._steps is not None and restored._steps is not None
@@ -115,9 +119,7 @@ def test_a_copy_and_a_restored_compensator_keep_their_compiled_steps() -> None:
 def test_a_model_gone_non_finite_is_restored_on_either_path() -> None:
     compiled, python = pair()
     data = stream(620, seed=5)
-    for state, dv, vm in data[:550]:
-        compiled.learn(state, dv, vm)
-        python.learn(state, dv, vm)
+    learn_all((compiled, python), data[:550])
     beta0 = field_slices(6)["beta0"][0]
     for comp in (compiled, python):  # poison every receptive field's offset on the first axis
         comp.learner._data[0, :, beta0] = np.inf
