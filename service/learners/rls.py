@@ -49,6 +49,7 @@ symmetric by construction (only one triangle is computed, then mirrored).
 """
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -334,6 +335,14 @@ class RLS(Learner):
             "max_eig_P": float(eig[-1]),
             "forgetting_skipped": self._n_guarded,
         }
+
+    def copy(self) -> "RLS":
+        """An independent copy: arrays copied, hyper-parameters (never mutated) shared. The server
+        publishes the residual with every model; deepcopy cost several times this."""
+        out = copy.copy(self)
+        for name in ("_M", "_W", "_rng", "_par", "_scratch", "_L"):
+            setattr(out, name, getattr(self, name).copy())
+        return out
 
     @property
     def P(self) -> np.ndarray:
