@@ -63,7 +63,7 @@ def summarise(raw: str, top: int = 18) -> dict[str, Any]:
             "inclusive_pct": share(inclusive)}
 
 
-def run(seconds: float, batch: bool, gil: bool, rate: int) -> dict[str, Any]:
+def run(seconds: float, batch: bool, gil: bool, rate: int, raw_out: str | None = None) -> dict[str, Any]:
     py_spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
     if not Path(py_spy).exists():
         raise SystemExit("profile_service: py-spy is not installed (pip install py-spy)")
@@ -87,6 +87,8 @@ def run(seconds: float, batch: bool, gil: bool, rate: int) -> dict[str, Any]:
             if spy.returncode != 0 or not out.exists():
                 raise SystemExit(f"profile_service: py-spy failed ({spy.returncode}): {err.strip()[-400:]}")
             res = summarise(out.read_text())
+            if raw_out:
+                shutil.copyfile(out, raw_out)
         finally:
             if client is not None:
                 client.close()
@@ -115,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gil", action="store_true", help="sample only the thread that holds the GIL")
     p.add_argument("--rate", type=int, default=250, help="py-spy samples per second")
     p.add_argument("--json", metavar="FILE")
+    p.add_argument("--raw", metavar="FILE", help="also keep py-spy's raw output (collapsed stacks, with lines)")
     args = p.parse_args(argv)
-    res = run(args.seconds, args.mode == "batch", args.gil, args.rate)
+    res = run(args.seconds, args.mode == "batch", args.gil, args.rate, args.raw)
     print_summary(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")

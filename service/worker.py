@@ -32,6 +32,7 @@ from ffcomp.service.robot import RobotSlot
 log = logging.getLogger("ffcomp.worker")
 
 BATCH = 256  # items per batch between control-op / publication checks
+YIELD_AFTER = 0.0002  # s: the longest run of items between two explicit GIL yields
 
 
 @dataclass
@@ -178,6 +179,8 @@ class LearningWorker:
     def _batch(self) -> set[RobotSlot]:
         q = self._queue
         touched: set[RobotSlot] = set()
+        clock = time.perf_counter
+        last_yield = clock()
         for _ in range(BATCH):
             try:
                 slot, item = q.popleft()
@@ -201,9 +204,13 @@ class LearningWorker:
                 self.last_error = f"{type(exc).__name__}: {exc}"
                 log.exception("learning failed for robot %s", slot.robot)
             self.processed += 1
-            # Yield the GIL between items: a predict waiting for it gets it now instead of
-            # after the interpreter's switch interval (the numba kernels hold the GIL).
-            time.sleep(0)
+            # A learned sample releases the GIL for most of its time (its compiled step is nogil),
+            # so a predict waiting for the GIL gets it then. Between those, yield explicitly, but
+            # not after every item: each yield is a GIL hand-over, dearer the busier the machine.
+            now = clock()
+            if now - last_yield >= YIELD_AFTER:
+                time.sleep(0)
+                last_yield = clock()
         if self._learned:
             # one call per batch: on this thread, busy with the learners' kernels in between, a
             # call per sample cost several µs each (measured at 11 robots x 100 Hz)
