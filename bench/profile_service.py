@@ -49,7 +49,8 @@ def summarise(raw: str, top: int = 18) -> dict[str, Any]:
         frames = stack.split(";")
         thread, frames = frames[0], frames[1:]
         total += n
-        threads[re.sub(r"\s*\(.*\)$", "", thread) or thread] += n
+        # 'thread (id): name' -> name (Zenoh's callback threads are 'Thread-N (pyo3-closure)')
+        threads[thread.split(":", 1)[1].strip() if ":" in thread else re.sub(r"\s*\(.*\)$", "", thread)] += n
         names = [_frame_name(f) for f in frames]
         if names:
             self_[names[-1]] += n

@@ -1,0 +1,31 @@
+"""bench/gil_wait.py and bench/profile_service.py: their outputs' layout (no timings asserted)."""
+from __future__ import annotations
+
+from ffcomp.bench import gil_wait
+from ffcomp.bench.profile_service import summarise
+
+RAW = """\
+thread (0x1): ffcomp-learning;_run (service/worker.py:160);_batch (service/worker.py:212) 30
+thread (0x1): ffcomp-learning;_run (service/worker.py:160);_learn (service/worker.py:225) 10
+thread (0x2);_on_predict (service/server.py:320);_predict (service/server.py:292) 60
+not a stack line
+"""
+
+
+def test_profile_summary_counts_threads_self_and_inclusive_frames() -> None:
+    res = summarise(RAW)
+    assert res["samples"] == 100
+    assert dict(res["threads_pct"]) == {"thread": 60.0, "ffcomp-learning": 40.0}
+    assert dict(res["self_pct"]) == {"server.py:_predict": 60.0, "worker.py:_batch": 30.0, "worker.py:_learn": 10.0}
+    inclusive = dict(res["inclusive_pct"])
+    assert inclusive["worker.py:_run"] == 40.0 and inclusive["server.py:_on_predict"] == 60.0
+
+
+def test_gil_wait_runs_every_variant_and_the_learning_ones_learn() -> None:
+    res = gil_wait.run(0.4, 1)
+    assert set(res["variants"]) == set(gil_wait.VARIANTS)
+    for name, r in res["variants"].items():
+        assert r["predicts"] == int(0.4 * gil_wait.HZ * gil_wait.ROBOTS)
+        assert r["late_us_p50"] >= 0 and r["predict_us_p99"] > 0
+        assert (r["learned"] > 0) == (name != "idle"), name
+        assert (r["writer_cpu_us_per_predict"] is not None) == name.endswith("+rec"), name
