@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -37,6 +38,9 @@ class McapFile:
         self._writer.write_metadata("ffcomp", metadata)
         self._writer.flush()
         self.channels: dict[int, foxglove.Channel] = {}  # the recorder's channel id -> this file's channel
+        self.loggers: dict[int, Any] = {}
+        """the recorder's channel id -> log(bytes, log_time) of this file's channel: the SDK's own
+        call under Channel.log, whose Python checks (JSON, str) cost as much again per message"""
         self.size = path.stat().st_size
 
     def channel(self, key: int, topic: str, encoding: str, schema: tuple[str, str, bytes],
@@ -49,6 +53,9 @@ class McapFile:
             ch = self.channels[key] = foxglove.Channel(
                 topic, message_encoding=encoding, context=self._context, metadata=metadata,
                 schema=foxglove.Schema(name=name, encoding=schema_encoding, data=data))
+            base = getattr(ch, "base", None)
+            self.loggers[key] = base.log if encoding != "json" and hasattr(base, "log") else (
+                lambda data, log_time, _ch=ch: _ch.log(data, log_time=log_time))
         return ch
 
     def flush(self, fsync: bool = False) -> None:
@@ -74,3 +81,4 @@ class McapFile:
             for ch in self.channels.values():
                 ch.close()
             self.channels.clear()
+            self.loggers.clear()

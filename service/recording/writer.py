@@ -359,8 +359,11 @@ class McapRecorder:
                 self._dropped_io += 1
                 return
         try:
-            fch = f.channels.get(ch.id) or f.channel(ch.id, ch.topic, MESSAGE_ENCODING, _schema(ch.kind), ch.metadata)
-            fch.log(data, log_time=t)
+            log = f.loggers.get(ch.id)
+            if log is None:
+                f.channel(ch.id, ch.topic, MESSAGE_ENCODING, _schema(ch.kind), ch.metadata)
+                log = f.loggers[ch.id]
+            log(data, t)
         except Exception as exc:  # the SDK refused it: the file is done for
             self._pending += 1
             self._fail(exc)
