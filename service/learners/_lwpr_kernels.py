@@ -80,7 +80,9 @@ def layout_at(N, base):
     """The offsets of every field of the RF record that starts at flat index ``base`` of the RF
     store, and (last) the record length.  The kernels address each RF through these offsets into
     the flat store instead of taking an array view per RF (a view costs two reference-count
-    updates), so every helper reads ``rec[L[...] + i]`` with ``rec`` the flat store."""
+    updates), so every helper reads ``rec[L[...] + i]`` with ``rec`` the flat store.  The update's
+    helpers take the record's base and compute these themselves: passed as a tuple, the offsets
+    were thirty arguments per call."""
     NN = N * N
     c = base
     D = c + N
@@ -277,7 +279,8 @@ def _init_rf(data, d, slot, tmpl, use_tmpl, xn, yn, fp, N, t, o_id, o_im, o_ia):
 
 # ---------------------------------------------------------------------------------- update parts
 @njit(cache=True, nogil=True)
-def _update_means(rec, L, xn, yn, w, xmz, N):
+def _update_means(rec, base, xn, yn, w, xmz, N):
+    L = layout_at(N, base)
     MX, VX, LAM, SW, BETA0 = L[6], L[7], L[15], L[17], L[22]
     swl = rec[SW] * rec[LAM]
     inv_fac = 1.0 / (swl + w)
@@ -292,8 +295,9 @@ def _update_means(rec, L, xn, yn, w, xmz, N):
 
 
 @njit(cache=True, nogil=True)
-def _update_regression(rec, L, x, y, w, N, xres, yres, e_cv, ytarget, xu):
+def _update_regression(rec, base, x, y, w, N, xres, yres, e_cv, ytarget, xu):
     """PLS statistics update; returns (yp, e_cv_R, e) as the reference does."""
+    L = layout_at(N, base)
     U, P, SXY, SSX, BETA, SSY, SS2, LAM = L[8], L[9], L[10], L[11], L[12], L[13], L[14], L[15]
     ND, SW, SEC, S, BETA0, SSP, SE2, TRUST, NREG = (L[16], L[17], L[18], L[21], L[22], L[23],
                                                     L[24], L[25], L[26])
@@ -443,8 +447,9 @@ def _idbd_step(rec, AL, B, HM, off, meta_rate, transMul, dJdM, ddJdMdM):
 
 
 @njit(cache=True, nogil=True)
-def _update_distance_metric(rec, L, w, dwdq, ddwdqdq, e_cv, e, xn, N, fp, diag_only, meta,
+def _update_distance_metric(rec, base, w, dwdq, ddwdqdq, e_cv, e, xn, N, fp, diag_only, meta,
                             derivOk, Ps, Pse, dwdM, dJ2dM, ddwdMdM, ddJ2dMdM, dx):
+    L = layout_at(N, base)
     c, D, M, AL, B, HM = L[0], L[1], L[2], L[3], L[4], L[5]
     SS2, LAM, ND, SW, SEC, H, RR, S, SE2, NREG = (L[14], L[15], L[16], L[17], L[18], L[19],
                                                   L[20], L[21], L[24], L[26])
@@ -568,7 +573,8 @@ def _update_distance_metric(rec, L, w, dwdq, ddwdqdq, e_cv, e, xn, N, fp, diag_o
 
 
 @njit(cache=True, nogil=True)
-def _check_add_projection(rec, L, N, fp):
+def _check_add_projection(rec, base, N, fp):
+    L = layout_at(N, base)
     U, P, SS2, LAM, ND, SW, SEC, SSP, NREG = (L[8], L[9], L[14], L[15], L[16], L[17], L[18],
                                               L[23], L[26])
     nReg = int(rec[NREG])
@@ -669,7 +675,8 @@ def update(x, y, data, ist, fp, ws):
         base0 = d * capacity * F
         _distances(rec, base0, F, N, num, xn, xc, d_diagonal, rec, base0 + L[27], F)
         for k in range(num):
-            Lk = layout_at(N, base0 + k * F)
+            b = base0 + k * F
+            Lk = layout_at(N, b)
             W, LAST = Lk[27], Lk[28]
             w, dwdq, ddwdqdq = _weight(rec[W], kern)
             if w > w_sec:
@@ -683,17 +690,17 @@ def update(x, y, data, ist, fp, ws):
                     w_sec = w
             if w > 0.001:
                 rec[W] = w
-                ymz = _update_means(rec, Lk, xn, yn, w, xmz, N)
-                yp_n, e_cv_R, e = _update_regression(rec, Lk, xmz, ymz, w, N, xres, yres, e_cv,
+                ymz = _update_means(rec, b, xn, yn, w, xmz, N)
+                yp_n, e_cv_R, e = _update_regression(rec, b, xmz, ymz, w, N, xres, yres, e_cv,
                                                      ytarget, xu)
                 if rec[Lk[25]] != 0.0:
                     yp += w * yp_n
                     sum_w += w
                 if update_D:
-                    _update_distance_metric(rec, Lk, w, dwdq, ddwdqdq, e_cv_R, e, xn, N, fp,
+                    _update_distance_metric(rec, b, w, dwdq, ddwdqdq, e_cv_R, e, xn, N, fp,
                                             diag_only, meta, derivOk, Ps, Pse, dwdM, dJ2dM,
                                             ddwdMdM, ddJ2dMdM, dx)
-                _check_add_projection(rec, Lk, N, fp)
+                _check_add_projection(rec, b, N, fp)
                 ND_k, LAM_k = Lk[16], Lk[15]
                 for i in range(int(rec[Lk[26]])):
                     rec[ND_k + i] = rec[ND_k + i] * rec[LAM_k + i] + 1
