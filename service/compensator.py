@@ -551,7 +551,9 @@ class _CompiledSteps:
         cp[ck.CP_GUARD] = comp.guard is not None
         cp[ck.CP_RESIDUAL] = comp.residual is not None
         if comp.guard is not None:
-            cp[ck.CP_BETA], cp[ck.CP_Z], cp[ck.CP_CORRELATION] = comp.guard.beta, comp.guard.z, comp.guard.correlation
+            g = comp.guard
+            cp[ck.CP_BETA], cp[ck.CP_Z], cp[ck.CP_CORRELATION] = g.beta, g.z, g.correlation
+            cp[ck.CP_RESPONSE], cp[ck.CP_CHANGE_Z], cp[ck.CP_BETA_RECENT] = g.response, g.change_z, g.beta_recent
         cp[o_ib:o_ob] = comp._in_bounds
         cp[o_ob:o_ec] = comp._out_bounds
         cp[o_ec:o_k] = comp._err_clip
@@ -562,7 +564,8 @@ class _CompiledSteps:
         # stand-ins for an absent residual or guard (the kernels never touch them then)
         self.no_residual = (np.zeros((m, m)), np.zeros((n, m)), np.zeros(1, dtype=np.uint64), np.zeros(5),
                             np.zeros((m, m)), np.zeros((3, m)))
-        self.no_guard = tuple(np.zeros(n) for _ in range(5))
+        self.no_guard = (*(np.zeros(n) for _ in range(5)), np.zeros((2, n)), np.zeros((4, n)),
+                         np.zeros(n, dtype=np.int64))
         self.out_r = np.zeros(2)
 
     @classmethod
@@ -600,7 +603,7 @@ class _CompiledSteps:
         ck, n, lrn, st = self.ck, self.n, comp.learner, comp._stats
         r, g = comp.residual, comp.guard
         res = (r._M, r._W, r._rng, r._par, r._L, r._scratch) if r is not None else self.no_residual
-        gs = (g.s_ee, g.s_ep, g.s_pp, g.weight, g.gain) if g is not None else self.no_guard
+        gs = (g.s_ee, g.s_ep, g.s_pp, g.weight, g.gain, g.realised, g.recent, g.changes) if g is not None else self.no_guard
         lab, err, out_r = np.empty(n), np.empty(n), self.out_r
         a = 1.0 / min(st.err_count + 1, _ERR_WINDOW)
         try:

@@ -23,8 +23,9 @@ from ffcomp.service.learners import _lwpr_kernels as K
 from ffcomp.service.learners import rls as R
 
 # cp: the compensator's constants for one call (built when its model last changed)
-CP_N_AXES, CP_ZERO_RULE, CP_GUARD, CP_RESIDUAL, CP_BETA, CP_Z, CP_CORRELATION = range(7)
-CP_SCALARS = 7
+(CP_N_AXES, CP_ZERO_RULE, CP_GUARD, CP_RESIDUAL, CP_BETA, CP_Z, CP_CORRELATION, CP_RESPONSE, CP_CHANGE_Z,
+ CP_BETA_RECENT) = range(10)
+CP_SCALARS = 10
 _ERR_STAT_MAX = 1e150
 
 
@@ -144,18 +145,37 @@ def predict_step(state, data, ist, fp, rW, cp, gain, out):
 
 
 @njit(cache=True, nogil=True)
+def _estimate(s_ee, s_ep, s_pp, weight, corr):
+    """guard._estimate for one axis: (g*, its standard error, whether there is evidence)."""
+    spp = _np_max(s_pp, 1e-300)
+    g_star = -s_ep / spp
+    resid = _np_max(s_ee - s_ep * s_ep / spp, 0.0)
+    dof = weight - 2.0 * corr
+    se = np.sqrt(resid / _np_max(dof, 1.0) * corr / spp)
+    return g_star, se, s_pp > 0.0 and dof > 0.0
+
+
+@njit(cache=True, nogil=True)
 def refresh_gain(s_ee, s_ep, s_pp, weight, z, corr, gain):
     """HarmGuard._refresh, element by element."""
     for i in range(s_ee.shape[0]):
-        spp = _np_max(s_pp[i], 1e-300)
-        g_star = -s_ep[i] / spp
-        resid = _np_max(s_ee[i] - s_ep[i] * s_ep[i] / spp, 0.0)
-        dof = weight[i] - 2.0 * corr
-        se = np.sqrt(resid / _np_max(dof, 1.0) * corr / spp)
+        g_star, se, ok = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)
         g = _clip_scalar_bounds(_np_min(g_star, 2.0 * (g_star - z * se)), 0.0, 1.0)
-        if s_pp[i] <= 0.0 or dof <= 0.0 or not math.isfinite(g):
+        if not ok or not math.isfinite(g):
             g = 0.0
         gain[i] = g
+
+
+@njit(cache=True, nogil=True)
+def detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr):
+    """HarmGuard._detect_change, element by element: an axis whose recent g* left the window's
+    keeps only the recent evidence."""
+    for i in range(s_ee.shape[0]):
+        g_all, se_all, ok_all = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)
+        g_new, se_new, ok_new = _estimate(recent[0, i], recent[1, i], recent[2, i], recent[3, i], corr)
+        if ok_all and ok_new and abs(g_new - g_all) > change_z * np.hypot(se_all, se_new):
+            changes[i] += 1
+            s_ee[i], s_ep[i], s_pp[i], weight[i] = recent[0, i], recent[1, i], recent[2, i], recent[3, i]
 
 
 _LEARN_SIG = types.int64(
@@ -165,6 +185,7 @@ _LEARN_SIG = types.int64(
     _VEC, types.float64,  # cp, the error statistic's step a
     _VEC, _IVEC, _IVEC, _IVEC,  # err_ms, error_clipped, label_clipped, prediction_clipped
     _VEC, _VEC, _VEC, _VEC, _VEC,  # guard: s_ee, s_ep, s_pp, weight, gain
+    _MAT, _MAT, _IVEC,  # guard: realised, recent, changes
     _VEC, _VEC, _VEC,  # out: label, error, the residual status (out_r[0])
 )
 
@@ -172,7 +193,7 @@ _LEARN_SIG = types.int64(
 @njit(_LEARN_SIG, cache=True, nogil=True)
 def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp, a,
                err_ms, error_clipped, label_clipped, prediction_clipped,
-               s_ee, s_ep, s_pp, weight, gain, lab, err, out_r):
+               s_ee, s_ep, s_pp, weight, gain, realised, recent, changes, lab, err, out_r):
     """Compensator.learn for a learning (not frozen) compensator whose prediction is finite.
     Returns DONE; NONFINITE or REFUSED with nothing changed; RESIDUAL_REFUSED after the learner
     learned (as the Python path). After DONE the caller counts the sample (n_learned, the
@@ -246,17 +267,33 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
                 moving = True
         active = moving or cp[CP_ZERO_RULE] == 0.0
         beta, z, corr = cp[CP_BETA], cp[CP_Z], cp[CP_CORRELATION]
+        response, change_z, beta_recent = cp[CP_RESPONSE], cp[CP_CHANGE_Z], cp[CP_BETA_RECENT]
         b = beta if active else 1.0
+        br = beta_recent if active else 1.0
         on = 1.0 if active else 0.0
         for i in range(n):
             if abs(p[i]) > 1.0:
                 prediction_clipped[i] += 1
             ec = cp[o_ec + i]
-            e0 = (_np_min(_np_max(err[i], -ec), ec) - dva[i]) / cp[o_ob + i]
+            ob = cp[o_ob + i]
+            e0 = (_np_min(_np_max(err[i], -ec), ec) - dva[i]) / ob
             pc = _clip_scalar_bounds(p[i], -1.0, 1.0)
+            if response > 1.0:  # HarmGuard.observe: the robot realises Δv through a first-order lag
+                dvn = dva[i] / ob
+                rate = on / response
+                realised[0, i] += rate * (dvn - realised[0, i])
+                realised[1, i] += rate * (pc - realised[1, i])
+                e0 = e0 + dvn - realised[0, i]
+                pc = realised[1, i]
             s_ee[i] = b * s_ee[i] + on * e0 * e0
             s_ep[i] = b * s_ep[i] + on * e0 * pc
             s_pp[i] = b * s_pp[i] + on * pc * pc
             weight[i] = b * weight[i] + on
+            recent[0, i] = br * recent[0, i] + on * (e0 * e0)
+            recent[1, i] = br * recent[1, i] + on * (e0 * pc)
+            recent[2, i] = br * recent[2, i] + on * (pc * pc)
+            recent[3, i] = br * recent[3, i] + on * 1.0
+        if change_z > 0.0:
+            detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr)
         refresh_gain(s_ee, s_ep, s_pp, weight, z, corr, gain)
     return DONE

@@ -28,6 +28,8 @@ VARIANTS = {
     "ssl_preset_like": {},
     "no_guard_no_residual": {"guard": False, "residual_lam": 0.0},
     "guard_only_no_zero_rule": {"residual_lam": 0.0, "zero_if_v_des_zero": False, "k": [0.5, 1.0, 1.5]},
+    # the guard's lagged response and a change test sensitive enough to fire on this stream
+    "guard_lagged_and_changing": {"guard_response": 4.0, "guard_change_z": 1.0, "guard_window": 400.0},
 }
 
 
@@ -40,8 +42,9 @@ def pair(**overrides: Any) -> tuple[Compensator, Compensator]:
     return compiled, python
 
 
-def stream(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(state, Δv applied, v_meas): smooth motion with signed zeros, stops and wild measurements."""
+def stream(n: int, seed: int, change_at: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(state, Δv applied, v_meas): smooth motion with signed zeros, stops and wild measurements;
+    from ``change_at`` on the robot's error changes sign (a repaired wheel, for the guard)."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
@@ -59,7 +62,8 @@ def stream(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]
         dv = rng.normal(0.0, 0.05, 3)
         if kind == 9:
             dv[2] = -0.0
-        vm = v + 0.1 * v + 0.05 + rng.normal(0.0, 0.01, 3)
+        sign = -1.0 if change_at is not None and i >= change_at else 1.0
+        vm = v + sign * (0.1 * v + 0.05) + rng.normal(0.0, 0.01, 3)
         if kind == 11:
             vm += np.array([3.0, -3.0, 20.0])  # beyond error_clip: clipped errors and labels
         if kind == 13:
@@ -79,7 +83,13 @@ def state_bytes(comp: Compensator) -> bytes:
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
     compiled, python = pair(**VARIANTS[variant])
-    for i, (state, dv, vm) in enumerate(stream(1300, seed=len(variant))):
+    changing = variant == "guard_lagged_and_changing"
+    for i, (state, dv, vm) in enumerate(stream(1300, seed=len(variant), change_at=700 if changing else None)):
+        if changing and i == 700:  # both guards' recent window: no gain where the whole window had one
+            for comp in (compiled, python):
+                g = comp.guard.get_state()
+                g["recent"] = [[100.0] * 3, [0.0] * 3, [100.0] * 3, [100.0] * 3]
+                comp.guard.set_state(g)
         if i in (600, 640):  # frozen for a while: predicts go on, nothing is learned
             compiled.freeze() if i == 600 else compiled.unfreeze()
             python.freeze() if i == 600 else python.unfreeze()
@@ -90,6 +100,8 @@ def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
             (bits(rb.label), bits(rb.error), rb.learned, rb.restored), i
         assert compiled.guard is None or compiled.guard.gain_list == python.guard.gain_list
     assert compiled.trained and compiled.learner.model_size > 3
+    if variant == "guard_lagged_and_changing":
+        assert compiled.guard.changes.sum() > 0  # the change test fired (and agreed)
     assert state_bytes(compiled) == state_bytes(python)
     assert compiled.summary() == python.summary()
 
