@@ -55,15 +55,13 @@ def client_mode_config(endpoint: str) -> Any:
 
 
 def start_router(port: int) -> Service:
-    argv = [sys.executable, "-m", "ffcomp", "router", "--listen", f"tcp/127.0.0.1:{port}"]
-    return Service(argv, port, PREFIX, "router")
+    return Service([sys.executable, "-m", "ffcomp", "router"], [], PREFIX, "router", port=port)
 
 
 def start_shard(router: Service, fleet_file: Path, server_id: str, data: Path, *extra: str) -> Service:
-    argv = [sys.executable, "-m", "ffcomp", "serve", "--mode", "client", "--connect", router.endpoint,
-            "--prefix", PREFIX, "--fleet", str(fleet_file), "--server-id", server_id, "--data", str(data),
-            "--log-level", "WARNING", *extra]
-    return Service(argv, router.port, PREFIX, server_id)
+    args = ["--mode", "client", "--connect", router.endpoint, "--prefix", PREFIX, "--fleet", str(fleet_file),
+            "--server-id", server_id, "--data", str(data), "--log-level", "WARNING", *extra]
+    return Service([sys.executable, "-m", "ffcomp", "serve"], args, PREFIX, server_id, port=router.port, listen=False)
 
 
 class OwnerWatch:

@@ -153,10 +153,13 @@ class Service(ServerProcess):
     tcp/127.0.0.1:<port>, pinned beside the busy loop under ``--contended``; stopped by PID
     (SIGTERM, then SIGKILL), its output file removed."""
 
-    def __init__(self, command: Sequence[str], args: Sequence[str], prefix: str, name: str) -> None:
+    def __init__(self, command: Sequence[str], args: Sequence[str], prefix: str, name: str, *,
+                 port: int | None = None, listen: bool = True) -> None:
+        """``listen``: on tcp/127.0.0.1:``port`` (default a free one); False: ``args`` say where it
+        connects, and ``port`` is that router's."""
         if CONTENTION is not None:
             command = CONTENTION.pinned(list(command))
-        super().__init__(args, prefix=prefix, command=command, cwd=REPO)
+        super().__init__(args, port=port, listen=listen, prefix=prefix, command=command, cwd=REPO)
         self.name = name
         self.data_dir: Path | None = None  # its --data directory, when the bench chose one
         self.start()

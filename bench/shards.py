@@ -67,12 +67,11 @@ def _cpu(pid: int) -> float:
 
 def start(name: str, fleet_file: Path, data: Path) -> Service:
     port = free_port()
-    argv = [sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{port}", "--prefix", PREFIX_SERVER,
-            "--fleet", str(fleet_file), "--data", str(data / name), "--log-level", "WARNING",
+    args = ["--prefix", PREFIX_SERVER, "--fleet", str(fleet_file), "--data", str(data / name), "--log-level", "WARNING",
             "--server-id", f"bench-{name.replace('_', '-')}"]
     if name != "one":
-        argv += ["--shards", "1" if name == "one_routed" else "2"]
-    return Service(argv, port, PREFIX_SERVER, name)
+        args += ["--shards", "1" if name == "one_routed" else "2"]
+    return Service([sys.executable, "-m", "ffcomp", "serve"], args, PREFIX_SERVER, name, port=port)
 
 
 def open_client(service: Service, shards: int) -> Any:

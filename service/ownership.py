@@ -86,6 +86,8 @@ class Ownership:
         self._settled_at = float("inf")  # no claim of a new robot before start() has seen the others
         self._thread: threading.Thread | None = None
         self._entities: list[Any] = []
+        self._session: Any = None
+        self._look_tokens = False  # a server joined: read every owner token before rebalancing
         self.claims = 0
         self.takeovers = 0
         """claims whose model came from another server's record"""
@@ -99,6 +101,7 @@ class Ownership:
     def start(self, session: Any, others: set[str]) -> None:
         """Before the endpoints are declared: learn the layout (owner tokens, models) synchronously."""
         self._members = frozenset({self.me, *others})
+        self._session = session
         liveliness = session.liveliness()
         self._entities.append(liveliness.declare_subscriber(keys.owner_wildcard(self.prefix), self._on_owner_token,
                                                             history=True))
@@ -166,6 +169,8 @@ class Ownership:
 
     # ------------------------------------------------------------------ membership and tokens
     def members_changed(self, others: set[str]) -> None:
+        if not self._members.issuperset(others):
+            self._look_tokens = True
         self._members = frozenset({self.me, *others})
         self._desired = {}  # a fresh cache: a handler may be reading the old one
         self._wake.set()
@@ -184,9 +189,11 @@ class Ownership:
         if other == self.me:
             return
         if present:
-            self._claimants.setdefault(robot, set()).add(other)
+            claimants = self._claimants.setdefault(robot, set())
+            seen = other in claimants  # read again (_read_owner_tokens): one conflict, counted once
+            claimants.add(other)
             self._gone.pop(robot, None)
-            if robot in self._owned:
+            if robot in self._owned and not seen:
                 self._conflict(robot, other)
         else:
             claimants = self._claimants.get(robot)
@@ -301,6 +308,9 @@ class Ownership:
     def _run(self) -> None:
         while not self._stopping:
             try:
+                if self._look_tokens:
+                    self._look_tokens = False
+                    self._read_owner_tokens()
                 self._reconcile()
                 if len(self._members) > 1:
                     self._put_changed()
@@ -308,6 +318,15 @@ class Ownership:
                 log.exception("ownership")
             self._wake.wait(RECONCILE_S)
             self._wake.clear()
+
+    def _read_owner_tokens(self) -> None:
+        """Every owner token there is, now: a server that joins (two partitions that heal) may
+        already own robots this one owns, and its tokens can arrive after its server token. Read
+        before rebalancing, they make the double claim a conflict on both sides (counted, reported)
+        instead of a quiet hand-over on one."""
+        for reply in self._session.liveliness().get(keys.owner_wildcard(self.prefix), timeout=1.0):
+            if reply.ok is not None:
+                self._token_seen(str(reply.ok.key_expr), present=True)
 
     def _reconcile(self) -> None:
         if self._thread is None:  # before begin(): the layout is still being learned
