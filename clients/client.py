@@ -194,7 +194,7 @@ class _Miss:
     err: Any = None
 
 
-def _read_reply(handler: Any, sent: float, timeout: float, client: "CompensationClient",
+def _read_reply(handler: zenoh.handlers.Handler[zenoh.Reply], sent: float, timeout: float, client: "CompensationClient",
                 key_name: str) -> tuple[bytes, float] | _Miss:
     """Wait for a query's reply (GIL released): (payload, rtt) if a good one came in time."""
     try:
@@ -211,7 +211,7 @@ def _read_reply(handler: Any, sent: float, timeout: float, client: "Compensation
     return reply.ok.payload.to_bytes(), rtt
 
 
-def _read_batch_replies(handler: Any, sent: float, client: "CompensationClient",
+def _read_batch_replies(handler: zenoh.handlers.Handler[zenoh.Reply], sent: float, client: "CompensationClient",
                         wanted: set[str]) -> tuple[dict[str, tuple[Any, float]], _Miss]:
     """Gather a batch query's replies: every server answers the robots it owns, in one reply each.
 
@@ -264,7 +264,7 @@ class PendingPredict:
 
     __slots__ = ("_robot", "_handler", "seq", "t", "_v_des", "sent", "_result")
 
-    def __init__(self, robot: "RobotClient", seq: int, t: float, v_des: list[float], handler: Any,
+    def __init__(self, robot: "RobotClient", seq: int, t: float, v_des: list[float], handler: zenoh.handlers.Handler[zenoh.Reply],
                  sent: float, result: PredictResult | None = None) -> None:
         self._robot = robot
         self._handler = handler
@@ -532,7 +532,7 @@ class CompensationClient:
     * ``admin_timeout`` (2.0): wait for admin replies (:meth:`admin`, :meth:`fleet`).
     """
 
-    def __init__(self, config_or_session: Any = None, prefix: str = keys.DEFAULT_PREFIX, *,
+    def __init__(self, config_or_session: zenoh.Session | zenoh.Config | str | None = None, prefix: str = keys.DEFAULT_PREFIX, *,
                  timeout: float = DEFAULT_TIMEOUT, clock: Callable[[], float] = time.monotonic,
                  acc_max_gap: float = DEFAULT_ACC_MAX_GAP, express: bool = False, observe_express: bool = False,
                  backoff_after: int = DEFAULT_BACKOFF_AFTER, backoff: float = DEFAULT_BACKOFF,
@@ -573,7 +573,7 @@ class CompensationClient:
         self._errors = self.session.declare_subscriber(keys.errors_wildcard(prefix), zenoh.handlers.RingChannel(1024))
 
     @staticmethod
-    def _open(config_or_session: Any) -> tuple[bool, Any]:
+    def _open(config_or_session: zenoh.Session | zenoh.Config | str | None) -> tuple[bool, zenoh.Session]:
         if isinstance(config_or_session, zenoh.Session):
             return False, config_or_session
         if config_or_session is None:
@@ -723,7 +723,7 @@ class CompensationClient:
                 ents = self._batch
         return ents
 
-    def _declare_querier(self, key: str) -> Any:
+    def _declare_querier(self, key: str) -> zenoh.Querier:
         """A predict querier: the QoS of every predict, per robot or batched. Target ALL: servers
         that share a fleet all see the query and only a robot's owner answers it; consolidation
         NONE hands each reply over as it comes (LATEST would hold it until every server is done)."""
@@ -733,7 +733,7 @@ class CompensationClient:
                                             priority=zenoh.Priority.INTERACTIVE_HIGH,
                                             congestion_control=zenoh.CongestionControl.DROP)
 
-    def _declare_publisher(self, key: str) -> Any:
+    def _declare_publisher(self, key: str) -> zenoh.Publisher:
         """An observe publisher: the QoS of every observe, per robot or batched."""
         return self.session.declare_publisher(key, encoding=_ENC_MSGPACK, express=self.observe_express,
                                               priority=zenoh.Priority.DATA,
@@ -816,7 +816,7 @@ class CompensationClient:
     def _query_one(self, key: str, timeout: float | None) -> dict[str, Any]:
         return codec.decode_json(None, self._query(key, timeout)[0])
 
-    def _query(self, key: str, timeout: float | None, target: Any = zenoh.QueryTarget.ALL) -> list[bytes]:
+    def _query(self, key: str, timeout: float | None, target: zenoh.QueryTarget = zenoh.QueryTarget.ALL) -> list[bytes]:
         """Every server sees the query (target ALL): the one that owns the robot answers."""
         if self._closed:
             raise ClientConfigError("client is closed")

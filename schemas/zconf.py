@@ -15,7 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
+
+if TYPE_CHECKING:  # annotations only: building a parser must not need the zenoh wheel
+    import zenoh
 
 DEFAULT_SERVER_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -48,7 +51,7 @@ def parse_cfg_item(item: str) -> tuple[str, str]:
 
 
 def zenoh_config(args: argparse.Namespace, default_listen: Sequence[str] = (),
-                 default_connect: Sequence[str] = (), default_mode: str = "peer") -> Any:
+                 default_connect: Sequence[str] = (), default_mode: str = "peer") -> zenoh.Config:
     """A ``zenoh.Config`` from the parsed flags of :func:`add_zenoh_args`. Raises ValueError on bad input."""
     import zenoh  # imported here: building a parser must not need the zenoh wheel
 
@@ -79,14 +82,14 @@ def zenoh_config(args: argparse.Namespace, default_listen: Sequence[str] = (),
     return conf
 
 
-def _insert(conf: Any, key: str, value: str) -> None:
+def _insert(conf: zenoh.Config, key: str, value: str) -> None:
     try:
         conf.insert_json5(key, value)
     except Exception as exc:
         raise ValueError(f"invalid Zenoh config {key}={value}: {exc}") from None
 
 
-def client_config(connect: Sequence[str] = (DEFAULT_SERVER_ENDPOINT,), listen: Sequence[str] = ()) -> Any:
+def client_config(connect: Sequence[str] = (DEFAULT_SERVER_ENDPOINT,), listen: Sequence[str] = ()) -> zenoh.Config:
     """A peer-mode client config without any flags: connect to ``connect``, listen nowhere, no scouting."""
     ns = argparse.Namespace(zenoh_config=None, mode=None, listen=[], connect=[], cfg=[], multicast_scouting=None)
     return zenoh_config(ns, default_listen=listen, default_connect=connect)

@@ -41,7 +41,7 @@ from ffcomp.service.learners.rls import MAX_ABS as RLS_MAX_ABS
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
-SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0}
+SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0, "guard_recent_z": 0.0}
 """settings added after state format 2, with the values that behave as the code did without them"""
 
 
@@ -81,6 +81,10 @@ class CompensatorSettings:
     """the guard drops its older evidence on an axis when the recent window's estimate differs from
     the whole window's by this many standard errors (the robot changed, e.g. a wheel was repaired);
     0 = never"""
+    guard_recent_z: float = 1.0
+    """the guard's gain also stays at or below its bound over the recent window alone, this many
+    standard errors below that window's estimate (a model that harms since a change is cut back
+    before the whole window shows it); 0 = no bound from the recent window"""
     residual_lam: float = 0.0
     """forgetting factor λ of the fast linear residual stacked on the learner (memory ≈ 1/(1 − λ)
     samples); 0 = no residual"""
@@ -126,7 +130,7 @@ class CompensatorSettings:
         check_positive_array("input_bounds", self.input_bounds, (self.n_in,))
         check_positive_array("output_bounds", self.output_bounds, (self.n_axes,))
         check_positive_array("error_clip", self.error_clip, (self.n_axes,))
-        for name in ("guard_window", "guard_z", "guard_response", "guard_change_z", "residual_lam"):
+        for name in ("guard_window", "guard_z", "guard_response", "guard_change_z", "guard_recent_z", "residual_lam"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a finite number, got {v!r}")
@@ -134,9 +138,10 @@ class CompensatorSettings:
             raise ConfigError(f"guard_window must be >= {GUARD_WINDOW_MIN:g} samples (the guard needs more than two "
                               f"independent samples' worth of evidence) and guard_z >= 0, got "
                               f"{self.guard_window!r}, {self.guard_z!r}")
-        if self.guard_response < 1 or self.guard_change_z < 0:
-            raise ConfigError(f"guard_response must be >= 1 sample (1: at once) and guard_change_z >= 0 (0: never), got "
-                              f"{self.guard_response!r}, {self.guard_change_z!r}")
+        if self.guard_response < 1 or self.guard_change_z < 0 or self.guard_recent_z < 0:
+            raise ConfigError(f"guard_response must be >= 1 sample (1: at once), guard_change_z >= 0 (0: never) and "
+                              f"guard_recent_z >= 0 (0: off), got {self.guard_response!r}, {self.guard_change_z!r}, "
+                              f"{self.guard_recent_z!r}")
         if not 0.0 <= self.residual_lam < 1.0:
             raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
@@ -217,7 +222,8 @@ class Compensator:
         self._k = check_positive_array("k", s.k, (s.n_axes,))
         self._zeros = np.zeros(s.n_axes)
         self._stats = _Stats.fresh(s.n_axes)
-        self.guard = HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_response, s.guard_change_z) if s.guard else None
+        self.guard = (HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_response, s.guard_change_z,
+                                recent_z=s.guard_recent_z) if s.guard else None)
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
         self._good: tuple[Learner, Learner | None] | None = None
         """copies of learner and residual taken while they predicted finite values (never mutated:
@@ -419,9 +425,13 @@ class Compensator:
 
     def freeze(self) -> None:
         self.frozen = True
+        if self.guard is not None:
+            self.guard.settle()
 
     def unfreeze(self) -> None:
         self.frozen = False
+        if self.guard is not None:
+            self.guard.refresh()
 
     def reset(self) -> None:
         """Forget the model and the counters; settings and freeze flag stay."""
@@ -516,6 +526,8 @@ class Compensator:
                     raise StateError("compensator guard state does not match settings.guard")
                 if comp.guard is not None:
                     comp.guard.set_state(state["guard"])
+                    if comp.frozen:
+                        comp.guard.settle()  # as freeze() left it
                 stats.n_restored = int(state.get("restored", 0))
                 good = state.get("good")
                 if good is not None:
@@ -554,6 +566,7 @@ class _CompiledSteps:
             g = comp.guard
             cp[ck.CP_BETA], cp[ck.CP_Z], cp[ck.CP_CORRELATION] = g.beta, g.z, g.correlation
             cp[ck.CP_RESPONSE], cp[ck.CP_CHANGE_Z], cp[ck.CP_BETA_RECENT] = g.response, g.change_z, g.beta_recent
+            cp[ck.CP_RECENT_Z] = g.recent_z
         cp[o_ib:o_ob] = comp._in_bounds
         cp[o_ob:o_ec] = comp._out_bounds
         cp[o_ec:o_k] = comp._err_clip

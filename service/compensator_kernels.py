@@ -24,8 +24,8 @@ from ffcomp.service.learners import rls as R
 
 # cp: the compensator's constants for one call (built when its model last changed)
 (CP_N_AXES, CP_ZERO_RULE, CP_GUARD, CP_RESIDUAL, CP_BETA, CP_Z, CP_CORRELATION, CP_RESPONSE, CP_CHANGE_Z,
- CP_BETA_RECENT) = range(10)
-CP_SCALARS = 10
+ CP_BETA_RECENT, CP_RECENT_Z) = range(11)
+CP_SCALARS = 11
 _ERR_STAT_MAX = 1e150
 
 
@@ -156,13 +156,20 @@ def _estimate(s_ee, s_ep, s_pp, weight, corr):
 
 
 @njit(cache=True, nogil=True)
-def refresh_gain(s_ee, s_ep, s_pp, weight, z, corr, gain):
+def refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, recent_z, corr, gain):
     """HarmGuard._refresh, element by element."""
     for i in range(s_ee.shape[0]):
         g_star, se, ok = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)
         g = _clip_scalar_bounds(_np_min(g_star, 2.0 * (g_star - z * se)), 0.0, 1.0)
         if not ok or not math.isfinite(g):
             g = 0.0
+        if recent_z > 0.0:
+            r_star, r_se, r_ok = _estimate(recent[0, i], recent[1, i], recent[2, i], recent[3, i], corr)
+            r = _clip_scalar_bounds(_np_min(r_star, 2.0 * (r_star - recent_z * r_se)), 0.0, 1.0)
+            if not math.isfinite(r):
+                r = 0.0
+            if r_ok:
+                g = _np_min(g, r)
         gain[i] = g
 
 
@@ -295,5 +302,5 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
             recent[3, i] = br * recent[3, i] + on * 1.0
         if change_z > 0.0:
             detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr)
-        refresh_gain(s_ee, s_ep, s_pp, weight, z, corr, gain)
+        refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, cp[CP_RECENT_Z], corr, gain)
     return DONE

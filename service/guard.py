@@ -20,6 +20,10 @@ whose predictions do not line up with the errors) g stays near 0 and compensatio
 as the evidence grows; on an axis where the model stops helping g falls back towards 0, and it
 rises again when the model helps. (The exponential window's effective size is about twice its nominal one, so the
 standard error errs large and the bound is conservative: the effective z is about 1.4 × z.)
+The gain is also held at or below the same bound taken over the recent window alone (the last
+fifth of the window, with ``recent_z`` standard errors): a change that makes the model harm now (a
+repaired wheel that the model still compensates) shows there first, while the whole window still
+vouches for the model.
 Samples are correlated in time (a 100 Hz stream of a smooth motion), so the
 standard error counts ``correlation`` consecutive samples as one, and the gain stays 0 until the
 window holds more than two such independent samples.
@@ -44,13 +48,15 @@ RESPONSE = 1.0
 CHANGE_Z = 3.0
 """default: standard errors of the difference between the recent and the whole window's g* that
 count as a change; 0 = never"""
+RECENT_Z = 1.0
+"""default: standard errors below the recent window's estimate that bound the gain too; 0 = no bound"""
 GUARD_WINDOW_MIN = 5.0 * CORRELATION
 """a shorter window never holds enough independent samples for the gain to open"""
 
 
 class HarmGuard:
     def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, response: float = RESPONSE,
-                 change_z: float = CHANGE_Z, correlation: float = CORRELATION) -> None:
+                 change_z: float = CHANGE_Z, correlation: float = CORRELATION, recent_z: float = RECENT_Z) -> None:
         if not window >= 1.0 or not np.isfinite(window):
             raise ConfigError(f"guard_window must be a number of samples >= 1, got {window!r}")
         if not z >= 0.0 or not np.isfinite(z):
@@ -59,6 +65,8 @@ class HarmGuard:
             raise ConfigError(f"guard_response must be a number of samples >= 1 (1: at once), got {response!r}")
         if not change_z >= 0.0 or not np.isfinite(change_z):
             raise ConfigError(f"guard_change_z must be >= 0 (0: never), got {change_z!r}")
+        if not recent_z >= 0.0 or not np.isfinite(recent_z):
+            raise ConfigError(f"guard_recent_z must be >= 0 (0: no bound from the recent window), got {recent_z!r}")
         if not correlation >= 1.0 or not np.isfinite(correlation):
             raise ConfigError(f"guard correlation must be >= 1 sample, got {correlation!r}")
         self.n_axes = n_axes
@@ -66,6 +74,7 @@ class HarmGuard:
         self.z = float(z)
         self.response = float(response)
         self.change_z = float(change_z)
+        self.recent_z = float(recent_z)
         # the low-pass makes consecutive scored samples alike for longer (an EMA of time constant s
         # spreads a sample over about 2s), so fewer of them are independent
         self.correlation = float(correlation)
@@ -124,10 +133,26 @@ class HarmGuard:
             self.s_ee, self.s_ep, self.s_pp, self.weight = (np.where(changed, r, a) for r, a in zip(
                 self.recent, (self.s_ee, self.s_ep, self.s_pp, self.weight)))
 
-    def _refresh(self) -> None:
+    def settle(self) -> None:
+        """The gains of a compensator that stops learning: the whole window's alone. The recent
+        window's bound answers a change while evidence of it comes in; a frozen model gets no more,
+        and its gains must not keep a dip of the moment it was frozen (a corner of its path)."""
+        self._refresh(recent=False)
+
+    def refresh(self) -> None:
+        """The gains again from the evidence, the recent window's bound included (learning resumes)."""
+        self._refresh()
+
+    def _refresh(self, recent: bool = True) -> None:
         g_star, se, ok = _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
         g = np.clip(np.minimum(g_star, 2.0 * (g_star - self.z * se)), 0.0, 1.0)
         g[~ok | ~np.isfinite(g)] = 0.0
+        if recent and self.recent_z > 0.0:
+            # the recent window's own bound, where it holds evidence (before, it is the whole window)
+            r_star, r_se, r_ok = _estimate(*self.recent, self.correlation)
+            r = np.clip(np.minimum(r_star, 2.0 * (r_star - self.recent_z * r_se)), 0.0, 1.0)
+            r[~np.isfinite(r)] = 0.0
+            g = np.where(r_ok, np.minimum(g, r), g)
         self.gain = g
         self.gain_list = g.tolist()
 

@@ -86,7 +86,7 @@ class Ownership:
         self._settled_at = float("inf")  # no claim of a new robot before start() has seen the others
         self._thread: threading.Thread | None = None
         self._entities: list[Any] = []
-        self._session: Any = None
+        self._session: zenoh.Session | None = None
         self._look_tokens = False  # a server joined: read every owner token before rebalancing
         self.claims = 0
         self.takeovers = 0
@@ -98,7 +98,7 @@ class Ownership:
         self.put_errors = 0
 
     # ------------------------------------------------------------------ life cycle
-    def start(self, session: Any, others: set[str]) -> None:
+    def start(self, session: zenoh.Session, others: set[str]) -> None:
         """Before the endpoints are declared: learn the layout (owner tokens, models) synchronously."""
         self._members = frozenset({self.me, *others})
         self._session = session
@@ -175,7 +175,7 @@ class Ownership:
         self._desired = {}  # a fresh cache: a handler may be reading the old one
         self._wake.set()
 
-    def _on_owner_token(self, sample: Any) -> None:
+    def _on_owner_token(self, sample: zenoh.Sample) -> None:
         try:
             self._token_seen(str(sample.key_expr), present=sample.kind == zenoh.SampleKind.PUT)
         except Exception:  # diagnostics must never take the server down

@@ -204,8 +204,8 @@ class Rebuilder:
                 rb.comp.reset()
         else:
             rb.frozen = name == "freeze"
-            if rb.comp is not None:
-                rb.comp.frozen = rb.frozen
+            if rb.comp is not None:  # as the server did it (a frozen guard settles its gains)
+                rb.comp.freeze() if rb.frozen else rb.comp.unfreeze()
 
     def _sample(self, robot: str, msg: Any) -> None:
         rb = self._robot(robot)

@@ -101,7 +101,7 @@ def undeclare_all(entities: list[Any]) -> None:
 class ModelReplica:
     """The latest ModelRecord of every robot heard of on a prefix (subscriber + queryable)."""
 
-    def __init__(self, session: Any, prefix: str) -> None:
+    def __init__(self, session: zenoh.Session, prefix: str) -> None:
         self.session = session
         self.prefix = prefix
         self._records: dict[str, ModelRecord] = {}
@@ -148,7 +148,7 @@ class ModelReplica:
                          priority=zenoh.Priority.DATA_LOW,
                          congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def _take(self, sample: Any) -> None:
+    def _take(self, sample: zenoh.Sample) -> None:
         try:
             rec = record_of(sample.payload.to_bytes())
             if str(sample.key_expr) != keys.model_key(rec.robot, self.prefix):
@@ -160,13 +160,13 @@ class ModelReplica:
             self.rejected += 1
             log.warning("model record on %s refused: %s", sample.key_expr, err.message)
 
-    def _on_sample(self, sample: Any) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             self._take(sample)
         except Exception:  # a callback must never raise into Zenoh
             log.exception("model record")
 
-    def _on_query(self, query: Any) -> None:
+    def _on_query(self, query: zenoh.Query) -> None:
         try:
             wanted = zenoh.KeyExpr(str(query.key_expr))
             for rec in list(self._records.values()):

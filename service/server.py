@@ -77,7 +77,7 @@ def default_server_id() -> str:
 class Server:
     """Usage: ``Server(fleet, zconf).start()`` ... ``stop()``; or ``run(stop_event)``."""
 
-    def __init__(self, fleet: FleetConfig, zconf: Any, *, prefix: str = keys.DEFAULT_PREFIX,
+    def __init__(self, fleet: FleetConfig, zconf: zenoh.Config, *, prefix: str = keys.DEFAULT_PREFIX,
                  server_id: str | None = None, recorder: Recorder | None = None,
                  snapshot_hook: SnapshotHook | None = None) -> None:
         self.config = fleet
@@ -102,9 +102,9 @@ class Server:
         self.observe_time = Tally()
         self.gc_pauses = GcPauses()  # installed while serving
         self.errors_unattributed = 0  # malformed traffic with no valid robot id in its key
-        self.session: Any = None
+        self.session: zenoh.Session | None = None
         self._entities: list[Any] = []
-        self._token: Any = None
+        self._token: zenoh.LivelinessToken | None = None
         self._started_ns = 0
         self._stopped = False
         self._robot_of_key: dict[str, str] = {}  # valid predict/observe key -> robot id (parse once)
@@ -232,7 +232,7 @@ class Server:
         self._event("evict", f"robot {slot.robot} evicted: untrained and silent, its place was needed",
                     {"evicted_total": self.fleet.evicted}, slot.robot)
 
-    def _on_server_token(self, sample: Any) -> None:
+    def _on_server_token(self, sample: zenoh.Sample) -> None:
         try:
             other = str(sample.key_expr).rsplit("/", 1)[-1]
             if sample.kind == zenoh.SampleKind.PUT:
@@ -323,7 +323,7 @@ class Server:
         # a tuple, not the list: the history then holds nothing the cyclic GC tracks (pairing.py)
         self.worker.push_command(slot, (req["t"], req["seq"], state, tuple(delta_v)))
 
-    def _on_predict(self, query: Any) -> None:
+    def _on_predict(self, query: zenoh.Query) -> None:
         t0 = time.perf_counter_ns()
         c0 = time.thread_time_ns()
         robot = None
@@ -352,7 +352,7 @@ class Server:
             self.predict_cpu.add(time.thread_time_ns() - c0)
             self.predict_time.add(time.perf_counter_ns() - t0)
 
-    def _on_predict_batch(self, query: Any) -> None:
+    def _on_predict_batch(self, query: zenoh.Query) -> None:
         """Many robots in one query: each robot is answered (or refused) on its own, one reply."""
         t0 = time.perf_counter_ns()
         c0 = time.thread_time_ns()
@@ -400,7 +400,7 @@ class Server:
         return encode(error_of(err))
 
     @staticmethod
-    def _reply_err(query: Any, payload: bytes, encoding: Any) -> None:
+    def _reply_err(query: zenoh.Query, payload: bytes, encoding: zenoh.Encoding) -> None:
         try:
             query.reply_err(payload, encoding=encoding)
         except Exception:
@@ -422,7 +422,7 @@ class Server:
         if self._recording and raw is not None:
             self.recorder.record("observe", robot, raw, time.time_ns())
 
-    def _on_observe(self, sample: Any) -> None:
+    def _on_observe(self, sample: zenoh.Sample) -> None:
         t0 = time.perf_counter_ns()
         robot = None
         try:
@@ -436,7 +436,7 @@ class Server:
         finally:
             self.observe_time.add(time.perf_counter_ns() - t0)
 
-    def _on_observe_batch(self, sample: Any) -> None:
+    def _on_observe_batch(self, sample: zenoh.Sample) -> None:
         t0 = time.perf_counter_ns()
         try:
             raw = sample.payload.to_bytes()
@@ -488,7 +488,7 @@ class Server:
             log.exception("publishing an error for %s failed", robot)
 
     # ------------------------------------------------------------------ admin (JSON)
-    def _on_admin(self, query: Any) -> None:
+    def _on_admin(self, query: zenoh.Query) -> None:
         robot = None
         try:
             key = str(query.key_expr)
@@ -543,7 +543,7 @@ class Server:
             head["limit"] = limit
         return b"".join((encode_json(head)[:-1], b',"robots":[', b",".join(s.published.fleet_json for s in page), b"]}"))
 
-    def _on_fleet(self, query: Any, key: str) -> None:
+    def _on_fleet(self, query: zenoh.Query, key: str) -> None:
         """A FleetListing query on ``key`` (<prefix>/fleet or this server's own listing key)."""
         try:
             offset, limit = _fleet_page(query.parameters)
@@ -575,7 +575,7 @@ class Server:
             "recorder": self.recorder.stats(),
         }
 
-    def _on_stats(self, query: Any) -> None:
+    def _on_stats(self, query: zenoh.Query) -> None:
         try:
             query.reply(self._stats_key, _json(self.stats()), encoding=ENC_JSON)
         except Exception as exc:

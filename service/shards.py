@@ -26,10 +26,13 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 from ffcomp.schemas import keys
 from ffcomp.schemas.zconf import DEFAULT_SERVER_ENDPOINT, zenoh_config
+
+if TYPE_CHECKING:  # annotations only: the function that opens a session imports zenoh itself
+    import zenoh
 
 log = logging.getLogger("ffcomp.shards")
 
@@ -129,7 +132,7 @@ def run_shards(args: argparse.Namespace, argv: Sequence[str]) -> int:
             router.close()
 
 
-def _wait_token(session: Any, prefix: str, server_id: str, proc: subprocess.Popen, stop: threading.Event) -> bool:
+def _wait_token(session: zenoh.Session, prefix: str, server_id: str, proc: subprocess.Popen, stop: threading.Event) -> bool:
     key = keys.server_token_key(server_id, prefix)
     deadline = time.monotonic() + READY_TIMEOUT_S
     while time.monotonic() < deadline and not stop.is_set() and proc.poll() is None:

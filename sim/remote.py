@@ -108,7 +108,10 @@ class ServerCompensation:
 
     def observe(self, t: float, v_meas: np.ndarray) -> None:
         self.robot.observe(v_meas, t=t)
-        self._sent += 1
+        if self._contacted:
+            # counted once a server answers for the robot: servers that share a fleet claim a new
+            # robot only after they have seen each other, and what it sent before is dropped
+            self._sent += 1
 
     def sync(self) -> dict:
         """Wait (bounded) until the server has received and processed every observation sent."""

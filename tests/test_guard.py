@@ -182,13 +182,58 @@ def test_after_a_repair_the_guard_drops_the_evidence_of_the_failed_robot() -> No
     repaired_e0 = rng.normal(0.0, 0.02, 1000)
     gains = {}
     for change_z in (0.0, 3.0):
-        g = HarmGuard(1, window=500, response=1.0, change_z=change_z)
+        g = HarmGuard(1, window=500, response=1.0, change_z=change_z, recent_z=0.0)  # the change test alone
         _feed(g, failed_e0[:, None], p[:2000, None])
         assert g.gain[0] > 0.95
         _feed(g, repaired_e0[:300, None], p[2000:2300, None])  # 3 s at 100 Hz
         gains[change_z] = (float(g.gain[0]), int(g.changes[0]))
     assert gains[3.0] == (0.0, gains[3.0][1]) and gains[3.0][1] >= 1, gains
     assert gains[0.0][0] > 0.3 and gains[0.0][1] == 0, gains  # without the change test it trusts the old evidence
+
+
+def test_the_recent_window_bounds_the_gain_when_the_model_starts_to_harm() -> None:
+    # as above, but with a noisy repaired robot, where the change test alone cannot tell the
+    # windows apart: the recent window's own bound still cuts the gain, long before the whole
+    # window would; and while the model helps, the recent bound leaves the gain as it was
+    rng = np.random.default_rng(4)
+    d = _smooth_signal(rng, 3000, 0.5)
+    failed_e0 = d[:2000] + rng.normal(0.0, 0.05, 2000)
+    p = -d
+    repaired_e0 = _smooth_signal(rng, 1000, 0.3)  # errors the model knows nothing of
+    gains = {}
+    for recent_z in (0.0, 1.0):
+        g = HarmGuard(1, window=500, response=1.0, change_z=0.0, recent_z=recent_z)
+        _feed(g, failed_e0[:, None], p[:2000, None])
+        helped = float(g.gain[0])
+        _feed(g, repaired_e0[:200, None], p[2000:2200, None])  # 2 s at 100 Hz
+        gains[recent_z] = (helped, float(g.gain[0]))
+    assert gains[1.0][0] > 0.9 and abs(gains[1.0][0] - gains[0.0][0]) < 0.05, gains
+    assert gains[1.0][1] == 0.0 and gains[0.0][1] > 0.3, gains
+
+
+def test_a_frozen_guard_keeps_the_whole_window_gain_and_a_restored_one_too() -> None:
+    # a dip of the recent window at the moment of freezing must not stay in the frozen gains
+    rng = np.random.default_rng(4)
+    d = _smooth_signal(rng, 2200, 0.5)
+    g = HarmGuard(1, window=500, change_z=0.0, recent_z=1.0)
+    _feed(g, d[:2000, None] + rng.normal(0.0, 0.05, (2000, 1)), -d[:2000, None])
+    _feed(g, _smooth_signal(rng, 80, 0.3)[:, None], -d[2000:2080, None])  # recent evidence against it
+    bounded = float(g.gain[0])
+    g.settle()
+    whole = float(g.gain[0])
+    g.refresh()
+    assert bounded == float(g.gain[0]) == 0.0 and whole > 0.3, (bounded, whole)
+    comp = _comp()
+    for _ in range(600):  # a robot that lags (gain 0.8): the model learns to help
+        v = rng.uniform(-1.0, 1.0, 2)
+        dv = np.asarray(comp.predict_state(v).delta_v)
+        comp.learn(v, dv, 0.8 * (v + dv))
+    comp.freeze()
+    settled = comp.guard.copy()
+    settled.settle()
+    restored = Compensator.from_state(comp.get_state())
+    assert restored.frozen and restored.guard.gain_list == comp.guard.gain_list == settled.gain_list
+    assert min(comp.guard.gain_list) > 0.5
 
 
 def test_a_dv_that_changes_faster_than_the_robot_follows_is_not_credited_when_its_response_is_modelled() -> None:
@@ -220,6 +265,7 @@ def test_old_states_and_logs_restore_with_the_guard_as_it_was() -> None:
         del state["guard"][k]
     old = Compensator.from_state(state)
     assert old.settings.guard_response == 1.0 and old.settings.guard_change_z == 0.0
+    assert old.settings.guard_recent_z == 0.0 and CompensatorSettings().guard_recent_z > 0.0
     assert CompensatorSettings().guard_change_z > 0.0
     with pytest.raises(ConfigError, match="guard_response"):
         CompensatorSettings(guard_response=0.5)
