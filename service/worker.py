@@ -73,7 +73,9 @@ class LearningWorker:
         self._record_samples = self.recorder.record_samples  # the samples' values as they are, a batch per call
         self._learned: list[LearnedSample] = []  # this batch's samples, recorded when it ends
         self._slots = slots
-        self._queue: deque[CommandItem | ObserveItem] = deque()
+        # maxlen: an append to a full queue drops its oldest item in the same atomic step, so two
+        # producer threads (predict, observe) can never take it past its capacity
+        self._queue: deque[CommandItem | ObserveItem] = deque(maxlen=capacity)
         self._control: deque[ControlOp] = deque()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -94,22 +96,24 @@ class LearningWorker:
         No wake-up: a command needs no work until a measurement arrives."""
         q = self._queue
         if len(q) >= self.capacity:
-            self._drop_oldest(by_predict=True)
+            self._count_drop(by_predict=True)
         q.append(CommandItem(slot, *cmd))
 
     def push_observe(self, slot: RobotSlot, obs: dict[str, Any]) -> None:
         q = self._queue
         if len(q) >= self.capacity:
-            self._drop_oldest(by_predict=False)
+            self._count_drop(by_predict=False)
         q.append(ObserveItem(slot, obs))
         self._wake.set()
 
-    def _drop_oldest(self, *, by_predict: bool) -> None:
-        # The count goes on the dropped item's robot, in a field that only this producer thread
-        # writes (so no increment is lost between the predict and observe threads).
+    def _count_drop(self, *, by_predict: bool) -> None:
+        # The append that follows drops the oldest item (maxlen). The count goes on that item's
+        # robot, in a field that only this producer thread writes (so no increment is lost between
+        # the predict and observe threads). Should the worker take an item in between, one drop is
+        # counted that did not happen: the count errs high, the bound holds.
         try:
-            victim = self._queue.popleft().slot
-        except IndexError:  # the worker emptied it meanwhile
+            victim = self._queue[0].slot
+        except IndexError:  # the worker emptied it meanwhile: nothing will be dropped
             return
         if by_predict:
             victim.counters.dropped_by_predict += 1

@@ -126,6 +126,38 @@ def test_full_queue_drops_the_oldest_and_counts_it() -> None:
     assert slot.counters.paired == 1
 
 
+def test_two_producers_never_take_the_queue_past_its_capacity() -> None:
+    # the predict and the observe threads push at once (the overload bench saw capacity + 1 before)
+    import threading
+
+    slot = _slot("pair-race")
+    w = LearningWorker(capacity=50, publish_interval=0.0, summary_interval=0.0, slots=lambda: [slot])
+    seen: list[int] = []
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.is_set():
+            seen.append(w.queued())
+
+    def commands() -> None:
+        for j in range(20_000):
+            w.push_command(slot, (float(j), j, np.zeros(6), np.zeros(3)))
+
+    def observes() -> None:
+        for j in range(20_000):
+            w.push_observe(slot, codec.observe(float(j), [0.0] * 3))
+
+    threads = [threading.Thread(target=f) for f in (watch, commands, observes)]
+    for t in threads:
+        t.start()
+    for t in threads[1:]:
+        t.join(60.0)
+    stop.set()
+    threads[0].join(10.0)
+    assert w.queued() == 50 and max(seen) <= 50
+    assert w.dropped >= 40_000 - 50  # every drop counted (a race may count one that did not happen)
+
+
 def test_control_ops_are_applied_by_the_worker_and_published() -> None:
     slot = _slot("pair-ctl")
     w = LearningWorker(capacity=100, publish_interval=10.0, summary_interval=0.0, slots=lambda: [slot])
