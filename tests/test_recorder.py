@@ -179,7 +179,10 @@ def test_failing_disk_drops_and_counts_without_blocking(tmp_path):
     res = json.loads(out.stdout.strip().splitlines()[-1])
     st = res["stats"]
     assert st["write_errors"] > 0 and st["dropped_io"] > 0 and st["files"] > 1
-    assert "I/O error" in st["last_error"]  # the SDK's words for EFBIG (and ENOSPC)
+    # the SDK's words for EFBIG (and ENOSPC); a later write to the same writer may be refused with
+    # "attempted another write after a write method failed", which can be the last error
+    assert "I/O error" in st["last_error"] or "after a write method failed" in st["last_error"], st["last_error"]
+    assert any(e["reason"] == "write_error" and "I/O error" in e.get("error", "") for e in res["events"])
     assert st["written"] + st["dropped"] >= 6000
     assert any(e["reason"] == "write_error" for e in res["events"])
     records = list(LogSet.of([tmp_path / "log"]).records())
