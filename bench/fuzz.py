@@ -4,7 +4,7 @@ What an outsider can send, from the schemas alone, to every key the server serve
 truncated bytes, wrong types, NaN/±Inf/huge values, wrong lengths, multi-MB payloads, deep
 nesting, unknown and missing fields, seq and time attacks, hostile robot ids (wildcards, `$`,
 `..`, 10 k characters, unicode), floods of new ids and bursts. Cases are drawn with hypothesis
-(``tests/test_fuzz.py``: a fixed budget on every test run; ``FFCOMP_FUZZ_EXAMPLES=10000`` for the
+(``tests/test_fuzz.py``: a fixed budget on every test run; ``FFCOMP_FUZZ_EXAMPLES=11000`` for the
 long run, see README). After each case a probe robot, trained and frozen beforehand, must answer
 bit for bit as before and in time, and no reply may carry the code ``internal``.
 """

@@ -1,7 +1,7 @@
 """Hostile messages against a real server (ffcomp.bench.fuzz): after every case the server is up,
 a frozen probe robot answers bit for bit as before and in time, and no reply says ``internal``.
 
-A fixed budget runs here; the long run is ``FFCOMP_FUZZ_EXAMPLES=10000 python3 dev.py test
+A fixed budget runs here; the long run is ``FFCOMP_FUZZ_EXAMPLES=11000 python3 dev.py test
 tests/test_fuzz.py`` (README)."""
 from __future__ import annotations
 
