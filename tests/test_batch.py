@@ -101,6 +101,9 @@ def test_batch_predict_equals_per_robot_predict_and_refuses_alone(raw) -> None:
     assert x["code"] == "bad_field" and "3 values" in x["message"] and x["seq"] == 503
     assert y["code"] == "bad_field" and "bat-y" in y["message"] and "v_des[0]" in y["message"] and y["seq"] == 504
     # both were remembered as commands: counted like per-robot predicts
+    deadline = time.monotonic() + 5.0  # a predict is counted after its reply has left
+    while raw.info("bat-a")["counters"]["predicts"] < 80 + 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert raw.info("bat-a")["counters"]["predicts"] == 80 + 2
 
 

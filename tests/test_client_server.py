@@ -44,7 +44,10 @@ def test_predict_before_learning_returns_exactly_v_des(client) -> None:
         assert r.v_cmd.tolist() == v  # bit for bit: no compensation before min_samples
         assert r.delta_v.tolist() == [0.0, 0.0, 0.0] and r.compensating is False
         assert r.model["samples"] == 0
-    info = bot.info()
+    # the server counts a predict after its reply has left (service/server.py, _remember): bounded wait
+    deadline = time.monotonic() + 5.0
+    while (info := bot.info())["counters"]["predicts"] < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert info["counters"]["predicts"] == 2 and info["samples"] == 0
 
 

@@ -118,7 +118,9 @@ def test_zero_compensation_before_learning(raw) -> None:
         assert rep["v_cmd"] == v
         assert rep["compensating"] is False
         assert rep["model"] == {"samples": 0, "model_size": 0, "frozen": False}
-        info = raw.info(robot)
+        deadline = time.monotonic() + 5.0  # a predict is counted after its reply has left
+        while (info := raw.info(robot))["counters"]["predicts"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert info["counters"]["predicts"] == 1 and info["updates"] == 0
 
 
