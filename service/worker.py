@@ -34,6 +34,9 @@ log = logging.getLogger("ffcomp.worker")
 
 BATCH = 256  # items per batch between control-op / publication checks
 YIELD_AFTER = 0.0002  # s: the longest run of items between two explicit GIL yields
+BEHIND_REST = 4.0
+"""behind (the queue over half full), the worker rests this many times as long as it worked between
+two yields: it then takes at most about a fifth of the GIL, and the predicts get the rest"""
 
 
 class CommandItem(NamedTuple):
@@ -204,6 +207,9 @@ class LearningWorker:
         touched: set[RobotSlot] = set()
         clock = time.perf_counter
         last_yield = clock()
+        # Behind (more work comes in than this thread can do): the predicts come first. The queue
+        # drops (and counts) what the worker cannot learn.
+        rest = BEHIND_REST * YIELD_AFTER if len(q) > self.capacity // 2 else 0.0
         for _ in range(BATCH):
             try:
                 item = q.popleft()
@@ -234,7 +240,7 @@ class LearningWorker:
             # not after every item: each yield is a GIL hand-over, dearer the busier the machine.
             now = clock()
             if now - last_yield >= YIELD_AFTER:
-                time.sleep(0)
+                time.sleep(rest)
                 last_yield = clock()
         if self._learned:
             # one call per batch: on this thread, busy with the learners' kernels in between, each

@@ -158,6 +158,23 @@ def test_two_producers_never_take_the_queue_past_its_capacity() -> None:
     assert w.dropped >= 40_000 - 50  # every drop counted (a race may count one that did not happen)
 
 
+def test_a_worker_that_falls_behind_rests_so_that_predicts_come_first(monkeypatch) -> None:
+    from ffcomp.service import worker as W
+
+    slot = _slot("pair-behind")
+    naps: list[float] = []
+    monkeypatch.setattr(W.time, "sleep", naps.append)
+    clock = iter(range(10**6))
+    monkeypatch.setattr(W.time, "perf_counter", lambda: next(clock) * 0.001)  # 1 ms per item: a yield each
+    for fill, expect in ((40, 0.0), (60, W.BEHIND_REST * W.YIELD_AFTER)):
+        w = W.LearningWorker(capacity=100, publish_interval=10.0, summary_interval=0.0, slots=lambda: [slot])
+        for j in range(fill):
+            w.push_command(slot, (float(j), j, np.zeros(6), np.zeros(3)))
+        naps.clear()
+        w._batch()
+        assert naps and set(naps) == {expect}, (fill, set(naps))
+
+
 def test_control_ops_are_applied_by_the_worker_and_published() -> None:
     slot = _slot("pair-ctl")
     w = LearningWorker(capacity=100, publish_interval=10.0, summary_interval=0.0, slots=lambda: [slot])
