@@ -157,7 +157,7 @@ def _estimate(s_ee, s_ep, s_pp, weight, corr):
 
 @njit(cache=True, nogil=True)
 def refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, recent_z, corr, gain):
-    """HarmGuard._refresh, element by element."""
+    """HarmGuard._set_gain from both windows' estimates, element by element."""
     for i in range(s_ee.shape[0]):
         g_star, se, ok = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)
         g = _clip_scalar_bounds(_np_min(g_star, 2.0 * (g_star - z * se)), 0.0, 1.0)
@@ -175,7 +175,7 @@ def refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, recent_z, corr, gain):
 
 @njit(cache=True, nogil=True)
 def detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr):
-    """HarmGuard._detect_change, element by element: an axis whose recent g* left the window's
+    """HarmGuard._drop_changed, element by element: an axis whose recent g* left the window's
     keeps only the recent evidence."""
     for i in range(s_ee.shape[0]):
         g_all, se_all, ok_all = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)

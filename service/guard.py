@@ -116,41 +116,48 @@ class HarmGuard:
         self.weight = b * self.weight + on
         br = np.where(active, self.beta_recent, 1.0)
         self.recent = br * self.recent + on * np.array([e0 * e0, e0 * p, p * p, np.ones_like(p)])
-        if self.change_z > 0.0:
-            self._detect_change()
-        self._refresh()
+        # each window's estimate once per sample: the change test and the gain both use them
+        whole = self._whole()
+        recent = _estimate(*self.recent, self.correlation)
+        if self.change_z > 0.0 and self._drop_changed(whole, recent):
+            whole = self._whole()
+        self._set_gain(whole, recent)
 
-    def _detect_change(self) -> None:
+    def _whole(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
+
+    def _drop_changed(self, whole: tuple[np.ndarray, ...], recent: tuple[np.ndarray, ...]) -> bool:
         """Where the recent window's g* differs from the whole window's by more than CHANGE_Z
         standard errors, the robot (or the model) changed: the window keeps only the recent evidence,
         so that evidence from before the change (e.g. a failed wheel, since repaired) no longer
-        vouches for a compensation that now harms."""
-        g_all, se_all, ok_all = _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
-        g_new, se_new, ok_new = _estimate(*self.recent, self.correlation)
+        vouches for a compensation that now harms. True if any axis changed."""
+        (g_all, se_all, ok_all), (g_new, se_new, ok_new) = whole, recent
         changed = ok_all & ok_new & (np.abs(g_new - g_all) > self.change_z * np.hypot(se_all, se_new))
-        if changed.any():
-            self.changes += changed
-            self.s_ee, self.s_ep, self.s_pp, self.weight = (np.where(changed, r, a) for r, a in zip(
-                self.recent, (self.s_ee, self.s_ep, self.s_pp, self.weight)))
+        if not changed.any():
+            return False
+        self.changes += changed
+        self.s_ee, self.s_ep, self.s_pp, self.weight = (np.where(changed, r, a) for r, a in zip(
+            self.recent, (self.s_ee, self.s_ep, self.s_pp, self.weight)))
+        return True
 
     def settle(self) -> None:
         """The gains of a compensator that stops learning: the whole window's alone. The recent
         window's bound answers a change while evidence of it comes in; a frozen model gets no more,
         and its gains must not keep a dip of the moment it was frozen (a corner of its path)."""
-        self._refresh(recent=False)
+        self._set_gain(self._whole(), None)
 
     def refresh(self) -> None:
         """The gains again from the evidence, the recent window's bound included (learning resumes)."""
-        self._refresh()
+        self._set_gain(self._whole(), _estimate(*self.recent, self.correlation))
 
-    def _refresh(self, recent: bool = True) -> None:
-        g_star, se, ok = _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
-        g = np.clip(np.minimum(g_star, 2.0 * (g_star - self.z * se)), 0.0, 1.0)
+    def _set_gain(self, whole: tuple[np.ndarray, ...], recent: tuple[np.ndarray, ...] | None) -> None:
+        g_star, se, ok = whole
+        g = _bound(g_star, se, self.z)
         g[~ok | ~np.isfinite(g)] = 0.0
-        if recent and self.recent_z > 0.0:
+        if recent is not None and self.recent_z > 0.0:
             # the recent window's own bound, where it holds evidence (before, it is the whole window)
-            r_star, r_se, r_ok = _estimate(*self.recent, self.correlation)
-            r = np.clip(np.minimum(r_star, 2.0 * (r_star - self.recent_z * r_se)), 0.0, 1.0)
+            r_star, r_se, r_ok = recent
+            r = _bound(r_star, r_se, self.recent_z)
             r[~np.isfinite(r)] = 0.0
             g = np.where(r_ok, np.minimum(g, r), g)
         self.gain = g
@@ -194,7 +201,7 @@ class HarmGuard:
         self.s_ee, self.s_ep, self.s_pp, self.weight = (arrays[k] for k in ("s_ee", "s_ep", "s_pp", "weight"))
         self.realised, self.recent = extra["realised"], extra["recent"]
         self.changes = extra["changes"].astype(np.int64)
-        self._refresh()
+        self.refresh()
 
     def copy(self) -> "HarmGuard":
         out = HarmGuard.__new__(HarmGuard)
@@ -203,6 +210,11 @@ class HarmGuard:
             setattr(out, k, getattr(self, k).copy())
         out.gain_list = list(self.gain_list)
         return out
+
+
+def _bound(g_star: np.ndarray, se: np.ndarray, z: float) -> np.ndarray:
+    """The gain a window's estimate allows: below twice its lower confidence bound, in [0, 1]."""
+    return np.clip(np.minimum(g_star, 2.0 * (g_star - z * se)), 0.0, 1.0)
 
 
 def _estimate(s_ee: np.ndarray, s_ep: np.ndarray, s_pp: np.ndarray, weight: np.ndarray,

@@ -105,9 +105,7 @@ class Ownership:
         liveliness = session.liveliness()
         self._entities.append(liveliness.declare_subscriber(keys.owner_wildcard(self.prefix), self._on_owner_token,
                                                             history=True))
-        for reply in liveliness.get(keys.owner_wildcard(self.prefix), timeout=2.0):
-            if reply.ok is not None:
-                self._token_seen(str(reply.ok.key_expr), present=True)
+        self._read_owner_tokens(timeout=2.0)
         self.replica = ModelReplica(session, self.prefix)
         self.replica.on_final = self._wake.set  # a robot handed over: claim it without waiting for the next look
         self.replica.start()
@@ -319,12 +317,12 @@ class Ownership:
             self._wake.wait(RECONCILE_S)
             self._wake.clear()
 
-    def _read_owner_tokens(self) -> None:
-        """Every owner token there is, now: a server that joins (two partitions that heal) may
-        already own robots this one owns, and its tokens can arrive after its server token. Read
-        before rebalancing, they make the double claim a conflict on both sides (counted, reported)
+    def _read_owner_tokens(self, timeout: float = 1.0) -> None:
+        """Every owner token there is, now: at start (the layout), and when a server joins, since
+        one that joins (two partitions that heal) may already own robots this one owns, and its tokens
+        can arrive after its server token. Read before rebalancing, they make the double claim a conflict on both sides (counted, reported)
         instead of a quiet hand-over on one."""
-        for reply in self._session.liveliness().get(keys.owner_wildcard(self.prefix), timeout=1.0):
+        for reply in self._session.liveliness().get(keys.owner_wildcard(self.prefix), timeout=timeout):
             if reply.ok is not None:
                 self._token_seen(str(reply.ok.key_expr), present=True)
 
