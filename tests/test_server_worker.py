@@ -162,10 +162,16 @@ def test_a_worker_that_falls_behind_rests_so_that_predicts_come_first(monkeypatc
     from ffcomp.service import worker as W
 
     slot = _slot("pair-behind")
+    import time
+    from types import SimpleNamespace
+
     naps: list[float] = []
-    monkeypatch.setattr(W.time, "sleep", naps.append)
     clock = iter(range(10**6))
-    monkeypatch.setattr(W.time, "perf_counter", lambda: next(clock) * 0.001)  # 1 ms per item: a yield each
+    # the worker's own view of time only (the real module stays as it is for everyone else)
+    fake = SimpleNamespace(**{n: getattr(time, n) for n in dir(time) if not n.startswith("_")})
+    fake.sleep = naps.append
+    fake.perf_counter = lambda: next(clock) * 0.001  # 1 ms per item: a yield after each
+    monkeypatch.setattr(W, "time", fake)
     for fill, expect in ((40, 0.0), (60, W.BEHIND_REST * W.YIELD_AFTER)):
         w = W.LearningWorker(capacity=100, publish_interval=10.0, summary_interval=0.0, slots=lambda: [slot])
         for j in range(fill):
