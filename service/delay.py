@@ -8,7 +8,10 @@ order lag T (the motors), ``v_meas(t) ≈ G·y(t − L) + b`` with ``y`` the com
 time constant T and G a full gain matrix (every measured axis on every commanded axis), and keeps
 the (T, L) of the best Gaussian log-likelihood, n·Σ log(unexplained / total variance) over the
 measured axes, summed over the recent windows with forgetting. Modelling T is what makes L the dead
-time: fitting the delay alone also absorbs the motors' lag. The gain matrix is what keeps a robot
+time: fitting the delay alone also absorbs the motors' lag. The lag's response is tried in two forms,
+the velocity at the measurement's stamp and its mean over the period from it (a velocity from two
+successive poses, or from encoder counts, is such a mean): one form alone fits the other kind of
+measurement best with L off by up to half a period, which is where τ would flip between two lags. The gain matrix is what keeps a robot
 whose axes couple (unequal wheels) from reading as a lag: on a circle the commands rotate, and a
 coupling between x and y turns them like a time shift does, which a per-axis gain cannot absorb.
 The log-likelihood weighs each axis by how much of it the commands explain, so an axis the
@@ -24,8 +27,10 @@ that fast.
 Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
 periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
 the confidence reaches ``CONFIDENT``, towards the best lag of the summed table (whole command
-periods), by at most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]. Pure: numpy only,
-called by the learning worker (never on the predict path).
+periods), by at most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]; once there, it
+moves again only for an estimate more than ``HOLD_PERIODS`` away. :attr:`DelayEstimator.settled`
+tells the pairer when samples paired with τ may be learned (service/pairer.py defers the others).
+Pure: numpy only, called by the learning worker (never on the predict path).
 """
 from __future__ import annotations
 
@@ -45,9 +50,13 @@ MAX_STEP = 1.0  # command periods "auto" may move per window
 MIN_MEAS = 100  # measurements in a window before it is used
 MIN_FIT = 50  # of them usable (a command next to each lag) after thinning
 MIN_LAG_PERIODS = 3  # shorter lags are not considered: see the module doc
-LAG_PERIODS = (0, 1, 2, 3, 5, 8)  # first-order time constants tried, in command periods
+LAG_PERIODS = (0, 1, 1.5, 2, 2.5, 3, 4, 5, 6.5, 8)  # first-order time constants tried, in command periods
+# ... each as the velocity at the measurement's stamp and as its mean over the period before it
+RESPONSES = tuple((k, mean) for k in LAG_PERIODS for mean in (False, True) if k or not mean)
 MEMORY = 30.0  # s: windows this old weigh 1/e in the estimate
 AGREE_PERIODS = 1.5  # a window agrees with the estimate when its best lag is this close
+HOLD_PERIODS = 0.75  # a settled τ moves only for an estimate farther than this (command periods)
+GIVE_UP_WINDOWS = 15  # "auto" never confident after this many windows: τ in use counts as settled
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,8 +95,18 @@ class DelayEstimator:
         self._sum: np.ndarray | None = None  # score tables summed with forgetting
         self._lags: np.ndarray | None = None
         self._best = self.tau  # the lag of the summed table's minimum (whole periods)
+        self._settled = not self.auto
+        self._confirmed = False  # "auto" has reached a confident estimate at least once
         self._next = -math.inf
         self.state = DelayState(None, 0.0, None, 0)
+
+    @property
+    def settled(self) -> bool:
+        """Whether measurements paired by time with :attr:`tau` are worth learning now: always with
+        a configured τ; with auto once τ reached a confident estimate (or after ``GIVE_UP_WINDOWS``
+        windows that gave none: then τ as it is), and not while τ moves towards a new estimate in
+        several steps. A label paired a few periods off teaches the model the lag."""
+        return self._settled
 
     def reset(self) -> None:
         """Forget the measurements (a clock step: old stamps no longer compare); keep τ in use."""
@@ -141,7 +160,15 @@ class DelayEstimator:
             # which pulls the refined minimum towards the longer side
             step = MAX_STEP * period
             target = min(max(self._best, self.lo), self.hi)
+            if self._settled and abs(estimate - self.tau) <= HOLD_PERIODS * period:
+                # a delay between two commands' lags would otherwise flip τ between them with the
+                # noise of the estimate, and every flip pairs a stretch of samples one period off
+                target = self.tau
             self.tau = target if abs(target - self.tau) <= step else self.tau + math.copysign(step, target - self.tau)
+            self._settled = abs(target - self.tau) <= 1e-9
+            self._confirmed = True
+        elif self.auto and not self._settled and (self._confirmed or self.state.windows >= GIVE_UP_WINDOWS):
+            self._settled = True  # no confident estimate (any more): τ stays where it is, and counts
         return self.state
 
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None
@@ -178,17 +205,18 @@ class DelayEstimator:
         v, vv = v[:, out_axes], vv[out_axes]
         u = cmd_u[:, in_axes]
         eye = np.eye(u.shape[1])
-        score = np.empty((len(LAG_PERIODS), len(lags)))
-        for row, k in enumerate(LAG_PERIODS):
-            y = _low_pass(u, k)[j]  # (lags, measurements, commanded axes)
+        score = np.empty((len(RESPONSES), len(lags)))
+        for row, (k, mean) in enumerate(RESPONSES):
+            y = _low_pass(u, k, mean)[j]  # (lags, measurements, commanded axes)
             y = y - y.mean(axis=1, keepdims=True)
             # every measured axis on every commanded axis (a gain matrix): a robot whose axes
             # couple (unequal wheels) turns a circle's commands, and a per-axis fit reads that
             # rotation as a lag
-            c = np.einsum("lma,lmb->lab", y, y)
-            b = np.einsum("lma,mc->lac", y, v)
+            yt = y.transpose(0, 2, 1)
+            c = yt @ y  # (lags, commanded, commanded)
+            b = yt @ v  # (lags, commanded, measured)
             ridge = 1e-9 * np.trace(c, axis1=1, axis2=2)[:, None, None] + 1e-300
-            explained = np.einsum("lac,lac->lc", b, np.linalg.solve(c + ridge * eye, b))
+            explained = np.sum(b * np.linalg.solve(c + ridge * eye, b), axis=1)
             resid = np.clip(vv - explained, 1e-9 * vv, vv)
             # the Gaussian log-likelihood of the fit (up to constants): an axis the noise dominates
             # (ω measured from the heading) weighs by how much it explains, not by its variance
@@ -196,13 +224,23 @@ class DelayEstimator:
         return lags, score
 
 
-def _low_pass(u: np.ndarray, periods: int) -> np.ndarray:
-    """First-order lag of time constant ``periods`` command periods, per column (causal FIR)."""
+def _low_pass(u: np.ndarray, periods: float, mean: bool = False) -> np.ndarray:
+    """A first-order lag of time constant ``periods`` command periods driven by the commands, each
+    held over its period, per column (causal FIR): its value at the end of each period, or with
+    ``mean`` its mean over the period. A velocity measured from two successive poses (or encoder
+    counts) is such a mean, so the command of the period itself already shows in it; one sampled
+    from a filter is closer to the value. The fit tries both: the likelihood picks."""
     if periods == 0:
         return u
     a = math.exp(-1.0 / periods)
-    n = 8 * periods  # a^n < 4e-4: the kernel is cut there
-    kernel = (1.0 - a) * a ** np.arange(n)
+    n = math.ceil(8 * periods)  # a^n < 4e-4: the kernel is cut there
+    if mean:
+        g = periods * (1.0 - a)  # share of the period's mean still owed to the earlier commands
+        kernel = np.empty(n)
+        kernel[0] = 1.0 - g
+        kernel[1:] = g * (1.0 - a) * a ** np.arange(n - 1)
+    else:
+        kernel = (1.0 - a) * a ** np.arange(n)
     kernel /= kernel.sum()
     out = np.empty_like(u)
     for c in range(u.shape[1]):

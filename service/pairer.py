@@ -3,8 +3,9 @@
 One :class:`Pairer` per robot, owned by the learning worker (the in-process simulation uses the
 same class). It holds the robot's :class:`~ffcomp.service.pairing.CommandHistory`, applies the
 client's fallback notices (the Δv really applied), watches the sender's clock for steps, holds
-observes that arrive before their command, learns each command once, and feeds the delay
-estimator. Pure: no clock of its own, no I/O.
+observes that arrive before their command, defers the ones paired by time while ``tau = "auto"``
+has not settled, learns each command once, and feeds the delay estimator. Pure: no clock of its
+own, no I/O.
 """
 from __future__ import annotations
 
@@ -22,12 +23,13 @@ HOLD = 0.1  # s: an observe at most this far ahead of the newest command is held
 HOLD_MAX = 32  # observes held per robot
 SEQ_AHEAD = 64  # an unknown seq at most this far past the newest one is early, not wrong
 FALLBACK_WAIT = 64  # commands a fallback notice waits for its (late) command
+DEFER_RELEASE = 64  # deferred observes re-paired per command once τ settled: a burst would hold the worker
 _IMPLAUSIBLE = frozenset(("ahead", "seq_t_mismatch", "seq_unknown"))
 TAU_WARN_PERIODS = 1.5  # the estimate and the configured τ this many command periods apart: an event
 
 
 Released = tuple[tuple[Command, dict[str, Any]], ...]
-"""held observes that a new command paired: (the command, its measurement) each"""
+"""held or deferred observes that pair now: (the command, its measurement) each"""
 _NOTHING: Released = ()  # shared: the usual answer allocates nothing (the worker runs this per message)
 
 
@@ -35,7 +37,8 @@ class PairingCounts:
     """Why observes were or were not learned (docs/wire.md); ``unpaired`` is their total."""
 
     __slots__ = ("duplicates", "early_held", "early_paired", "early_expired", "ahead", "seq_unknown",
-                 "seq_t_mismatch", "no_command", "clock_steps", "clock_gaps", "clock_skipped", "fallbacks")
+                 "seq_t_mismatch", "no_command", "clock_steps", "clock_gaps", "clock_skipped", "fallbacks",
+                 "deferred", "deferred_paired", "deferred_expired")
 
     def __init__(self) -> None:
         for k in self.__slots__:
@@ -54,6 +57,9 @@ class Pairer:
         self.counts = PairingCounts()
         self.unpaired = 0  # observes that gave no sample, every reason together
         self._held: deque[dict[str, Any]] = deque()
+        # paired by time while "auto" τ had not settled: re-paired with the settled τ, as long as
+        # their commands are still in the history (so at most that many)
+        self._deferred: deque[dict[str, Any]] = deque()
         # seq -> (commands still to wait for it, the seq whose Δv it got instead or None: v_des)
         self._fallback_wait: dict[int, tuple[int, int | None]] = {}
         self._obs_t: float | None = None  # newest observe stamp (clock-step check)
@@ -70,6 +76,11 @@ class Pairer:
     @property
     def held(self) -> int:
         return len(self._held)
+
+    @property
+    def deferred(self) -> int:
+        """observes waiting for τ to settle"""
+        return len(self._deferred)
 
     # ------------------------------------------------------------------ commands
     def command(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> Released:
@@ -94,12 +105,18 @@ class Pairer:
                 self.counts.fallbacks += 1
             self._age_fallbacks()
         hist.add_values(t, seq, state, delta_v)
-        return self._release() if self._held else _NOTHING
+        out = self._release() if self._held else _NOTHING
+        if self._deferred and self.delay.settled:
+            out = out + self._release_deferred()
+        return out
 
     def _new_epoch(self, t: float | None) -> None:
         for _ in range(len(self._held)):  # they wait for commands of the old clock
             self._give_up("early_expired")
         self._held.clear()
+        for _ in range(len(self._deferred)):
+            self._give_up("deferred_expired")
+        self._deferred.clear()
         self.history.clear()
         self._fallback_wait.clear()
         self.delay.reset()
@@ -164,6 +181,8 @@ class Pairer:
             if len(self._held) > HOLD_MAX:
                 self._held.popleft()
                 self._give_up("early_expired")
+        elif verdict == "deferred":
+            self._defer(obs)
         else:
             self._give_up(verdict)
         if self.delay.add(t, obs["v_meas"]):
@@ -200,9 +219,36 @@ class Pairer:
                 out.append((v, obs))
             elif v == "early":
                 keep.append(obs)
+            elif v == "deferred":
+                self.counts.early_paired += 1  # its command came; τ has not settled
+                self._defer(obs)
             else:
                 self._give_up("early_expired")
         self._held = keep
+        return tuple(out)
+
+    def _defer(self, obs: dict[str, Any]) -> None:
+        self.counts.deferred += 1
+        self._deferred.append(obs)
+        if len(self._deferred) > self.history.capacity:  # its command is about to leave the history
+            self._deferred.popleft()
+            self._give_up("deferred_expired")
+
+    def _release_deferred(self) -> Released:
+        """Re-pair the oldest deferred observes with the settled τ (their own verdicts now)."""
+        out: list[tuple[Command, dict[str, Any]]] = []
+        dq = self._deferred
+        for _ in range(min(DEFER_RELEASE, len(dq))):
+            obs = dq.popleft()
+            v = self._try(obs)
+            if type(v) is Command:
+                self.counts.deferred_paired += 1
+                out.append((v, obs))
+            elif v == "early":  # τ got shorter than when it came: its command is still to come
+                self.counts.early_held += 1
+                self._held.append(obs)
+            else:
+                self._give_up(v)
         return tuple(out)
 
     def _try(self, obs: dict[str, Any]) -> Command | str:
@@ -223,6 +269,8 @@ class Pairer:
             if not -tol <= lag <= tau + SEQ_SLACK:  # seq wins, but t must be plausible for it
                 return "seq_t_mismatch"
         else:
+            if not self.delay.settled:
+                return "deferred"  # tau = "auto" has no τ to pair with yet (docs/wire.md, "Delay")
             target = t - tau
             newest = hist.newest_t
             if newest is None or target > newest + tol:
@@ -242,6 +290,6 @@ class Pairer:
         st = d.state
         return {
             "tau": d.configured, "tau_auto": d.auto, "tau_used": d.tau, "tau_estimate": st.estimate,
-            "confidence": st.confidence, "period": st.period, "windows": st.windows,
+            "confidence": st.confidence, "period": st.period, "windows": st.windows, "settled": d.settled,
         }
 

@@ -179,7 +179,7 @@ class RobotSlot:
             "learner_summary": jsonable(s["learner"]),
             **_guard_fields(pub.comp),
             "delay": jsonable(self.pairer.summary()),
-            "pairing": {**self.pairer.counts.as_dict(), "held": self.pairer.held},
+            "pairing": {**self.pairer.counts.as_dict(), "held": self.pairer.held, "waiting_tau": self.pairer.deferred},
         }
 
     def fleet_entry(self) -> dict[str, Any]:

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from ffcomp.service.config import parse_fleet
-from ffcomp.service.delay import DelayEstimator
+from ffcomp.service import delay as delay_mod
+from ffcomp.service.delay import EVERY, GIVE_UP_WINDOWS, DelayEstimator
 from ffcomp.service.errors import ConfigError
 from ffcomp.service.pairer import CLOCK_STEP, HOLD_MAX, Pairer
 
@@ -168,33 +169,42 @@ def test_small_reordering_is_not_a_clock_step() -> None:
 
 # --------------------------------------------------------------------------- the delay
 def _plant_run(est: DelayEstimator, delay: float, seconds: float, seed: int = 0, time_constant: float = 0.025,
-               noise: float = 0.02) -> list[float]:
+               noise: float = 0.02, mean: bool = False) -> list[float]:
     """Commands: random steps every 0.3 s (a robot driving); velocity: dead time + first-order lag;
-    measurements with noise, stamped by the sender's clock. Feeds ``est``; returns its τ in use."""
+    measurements with noise, stamped by the sender's clock: the velocity at the stamp, or with
+    ``mean`` its mean over the period from the stamp on (a velocity from two successive poses).
+    Feeds ``est``; returns its τ in use."""
     rng = np.random.default_rng(seed)
     n = int(seconds / DT)
     u = np.repeat(rng.uniform(-1, 1, (n // 30 + 1, 3)), 30, axis=0)[:n]
     u = u + 0.02 * rng.standard_normal(u.shape)
     a = math.exp(-DT / time_constant)
+    g = time_constant / DT * (1 - a)  # the share of a period's mean owed to the velocity at its start
     v = np.zeros(3)
     d = int(round(delay / DT))
     times = 100.0 + DT * np.arange(n)
     taus = []
     for k in range(d, n):
+        start = v
         v = a * v + (1 - a) * u[k - d]
-        if est.add(times[k], (v + noise * rng.standard_normal(3)).tolist()):
+        meas = (1 - g) * u[k - d] + g * start if mean else v
+        if est.add(times[k], (meas + noise * rng.standard_normal(3)).tolist()):
             i = k + 1
             est.update(times[:i], u[:i])
         taus.append(est.tau)
     return taus
 
 
+@pytest.mark.parametrize("mean", [False, True], ids=["sampled", "interval-mean"])
+@pytest.mark.parametrize("time_constant", [0.025, 0.05])
 @pytest.mark.parametrize("delay", [0.07, 0.13])
-def test_the_delay_estimate_finds_the_dead_time(delay: float) -> None:
+def test_the_delay_estimate_finds_the_dead_time(delay: float, time_constant: float, mean: bool) -> None:
+    """Whether the velocity is sampled at its stamp or averaged over the period after it, and
+    whether the motors' time constant lies on the grid of tried ones (5 periods) or between two."""
     est = DelayEstimator(TAU, 3, auto=False)
-    _plant_run(est, delay, 40.0)  # a configured τ is checked every 6 s: 5 windows to be confident
+    _plant_run(est, delay, 40.0, time_constant=time_constant, mean=mean)  # checked every 6 s: 5 windows
     st = est.state
-    assert st.estimate is not None and abs(st.estimate - delay) <= DT, st
+    assert st.estimate is not None and abs(st.estimate - delay) <= DT / 4, st  # well inside the midpoint to a neighbour
     assert st.confidence >= 0.8 and st.period == pytest.approx(DT)
     assert est.tau == TAU  # not auto: the configured τ stays in use
 
@@ -208,6 +218,88 @@ def test_auto_follows_the_estimate_smoothly_and_within_bounds() -> None:
     far = DelayEstimator(TAU, 3, auto=True)
     _plant_run(far, 0.35, 30.0)
     assert far.tau <= far.hi + 1e-12 and far.hi == pytest.approx(0.2)  # bounded: max(2τ, τ + 0.1 s)
+
+
+def _scripted_taus(monkeypatch: pytest.MonkeyPatch, bests: list[float]) -> list[float]:
+    """τ in use after each of the windows whose own best lag is each of ``bests``."""
+    est = DelayEstimator(0.13, 1, auto=True)
+    lags = 0.1 + DT * np.arange(8)
+    script = iter(bests)
+    monkeypatch.setattr(est, "_window_table", lambda *_a: (lags, ((lags - next(script)) ** 2)[None, :] * 1e6))
+    cmd_t = 100.0 + DT * np.arange(10)
+    return [est.update(cmd_t, np.zeros((10, 1))) and est.tau for _ in bests]
+
+
+def test_a_settled_auto_tau_holds_against_an_estimate_between_two_lags(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A delay between two commands' lags: the estimate sits near the midpoint. τ stays where it
+    settled until the estimate is clearly nearer another lag (HOLD_PERIODS), so pairing does not
+    flip a period back and forth with the noise. The windows are scripted: the rule is what is tested."""
+    bests = [0.13] * 5 + [0.1356] * 20 + [0.1395] * 20  # settles at 130; just past the midpoint; clearly 140
+    taus = _scripted_taus(monkeypatch, bests)
+    assert taus[4:25] == [pytest.approx(0.13)] * 21
+    assert taus[-1] == pytest.approx(0.14)
+    monkeypatch.setattr(delay_mod, "HOLD_PERIODS", 0.0)  # without the hold, the midpoint flips it
+    assert _scripted_taus(monkeypatch, bests)[24] == pytest.approx(0.14)
+
+
+def test_auto_waits_for_tau_then_learns_what_it_deferred_with_it() -> None:
+    """tau = "auto", configured 0.1 s, true delay 0.15 s: until τ has settled on the estimate, an
+    observe paired by time is deferred, not learned and not lost; then each is paired with the
+    settled τ and handed out by the next commands. Every sample learned has the true lag."""
+    p = Pairer(tau=TAU, tolerance=TOL, capacity=4096, n_axes=3, tau_auto=True)
+    rng = np.random.default_rng(5)
+    n, d = 4000, 15
+    u = np.repeat(rng.uniform(-1, 1, (n // 30 + 1, 3)), 30, axis=0)[:n] + 0.02 * rng.standard_normal((n, 3))
+    a, v = math.exp(-DT / 0.025), np.zeros(3)
+    t_cmd, learned, settled_at = {}, [], None
+    for k in range(n):
+        t = 100.0 + k * DT
+        t_cmd[k] = t
+        learned += [(c.seq, o["t"]) for c, o in p.command(t, k, np.concatenate([u[k], np.zeros(3)]), (0.0,) * 3)]
+        if k >= d:
+            v = a * v + (1 - a) * u[k - d]
+            c = p.observe(_obs(t, v_meas=(v + 0.02 * rng.standard_normal(3)).tolist()))
+            if c is not None:
+                learned.append((c.seq, t))
+        if settled_at is None and p.delay.settled:
+            settled_at = k
+    assert settled_at is not None and p.tau == pytest.approx(0.15)
+    assert p.counts.deferred >= (settled_at - d) - 5 and p.deferred == 0
+    assert p.counts.deferred_paired >= p.counts.deferred - 5 and p.counts.deferred_expired == 0
+    assert all(math.isclose(t_m - t_cmd[s], 0.15, abs_tol=1e-6) for s, t_m in learned)
+    assert len(learned) >= n - d - 25  # nothing but the first few commands' measurements is lost
+    assert p.unpaired <= 25
+
+
+def test_deferred_observes_expire_with_their_commands_and_with_a_clock_step() -> None:
+    p = Pairer(tau=TAU, tolerance=TOL, capacity=64, n_axes=3, tau_auto=True)
+    _commands(p, 200)
+    for k in range(150):  # before any estimate: all deferred, at most as many as commands are kept
+        assert p.observe(_obs(50.0 + k * DT + TAU)) is None
+    assert p.deferred == 64 and p.counts.deferred == 150 and p.counts.deferred_expired == 150 - 64
+    p.observe(_obs(50.0 + 150 * DT + TAU, seq=150))  # with seq: paired at once, whatever τ is
+    assert p.counts.deferred == 150 and p.deferred == 64
+    p.command(50.0 + 200 * DT - 5.0, 200, _state(0), (0.0,) * 3)  # the clock steps back 5 s
+    assert p.deferred == 0 and p.counts.deferred_expired == 150
+    assert p.unpaired == 150 + p.counts.clock_steps * 0
+
+
+def test_auto_without_an_estimate_gives_up_waiting_and_pairs_with_its_tau() -> None:
+    """Standing still there is nothing to estimate from: after GIVE_UP_WINDOWS windows "auto"
+    pairs with the τ it has (the configured one) and learns what it deferred with it."""
+    p = Pairer(tau=TAU, tolerance=TOL, capacity=8192, n_axes=3, tau_auto=True)
+    learned = []
+    n = int((GIVE_UP_WINDOWS + 3) * EVERY / DT)
+    for k in range(n):
+        t = 100.0 + k * DT
+        learned += [c.seq for c, _o in p.command(t, k, _state(0), (0.0,) * 3)]
+        if k >= 10:
+            c = p.observe(_obs(t))
+            learned += [c.seq] if c is not None else []
+        if k == int((GIVE_UP_WINDOWS - 2) * EVERY / DT):
+            assert not p.delay.settled and not learned
+    assert p.delay.settled and p.tau == TAU and p.delay.state.estimate is None
+    assert sorted(learned) == list(range(n - 10)) and p.counts.deferred_paired == p.counts.deferred > 0
 
 
 def test_no_estimate_while_standing_still() -> None:
@@ -272,9 +364,11 @@ def test_worker_reports_a_delay_that_differs_from_the_configured_tau(auto: bool)
     assert abs(delay["tau_estimate"] - 0.15) <= DT and delay["confidence"] >= 0.8
     if auto:
         assert abs(delay["tau_used"] - 0.15) <= DT
-        lags = [m["t_meas"] - m["t_cmd"] for m in rec.of("sample", "pair-delay")[-100:]]
+        lags = [m["t_meas"] - m["t_cmd"] for m in rec.of("sample", "pair-delay")]
         assert abs(delay["tau_used"] - round(delay["tau_used"] / DT) * DT) < 1e-9  # whole periods
-        assert all(abs(lag - 0.15) <= 1e-6 for lag in lags)  # pairing followed it
+        # every sample: the ones measured before τ settled were deferred, then paired with it
+        assert all(abs(lag - 0.15) <= 1e-6 for lag in lags) and len(lags) >= n - d - 25
+        assert info["pairing"]["deferred_paired"] > 500 and info["pairing"]["deferred"] == info["pairing"]["deferred_paired"]
     else:
         assert delay["tau_used"] == 0.1
         lags = [m["t_meas"] - m["t_cmd"] for m in rec.of("sample", "pair-delay")[-100:]]
