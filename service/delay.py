@@ -205,22 +205,20 @@ class DelayEstimator:
         v, vv = v[:, out_axes], vv[out_axes]
         u = cmd_u[:, in_axes]
         eye = np.eye(u.shape[1])
-        score = np.empty((len(RESPONSES), len(lags)))
-        for row, (k, mean) in enumerate(RESPONSES):
-            y = _low_pass(u, k, mean)[j]  # (lags, measurements, commanded axes)
-            y = y - y.mean(axis=1, keepdims=True)
-            # every measured axis on every commanded axis (a gain matrix): a robot whose axes
-            # couple (unequal wheels) turns a circle's commands, and a per-axis fit reads that
-            # rotation as a lag
-            yt = y.transpose(0, 2, 1)
-            c = yt @ y  # (lags, commanded, commanded)
-            b = yt @ v  # (lags, commanded, measured)
-            ridge = 1e-9 * np.trace(c, axis1=1, axis2=2)[:, None, None] + 1e-300
-            explained = np.sum(b * np.linalg.solve(c + ridge * eye, b), axis=1)
-            resid = np.clip(vv - explained, 1e-9 * vv, vv)
-            # the Gaussian log-likelihood of the fit (up to constants): an axis the noise dominates
-            # (ω measured from the heading) weighs by how much it explains, not by its variance
-            score[row] = len(v) * np.sum(np.log(resid / vv), axis=1)
+        # every (response, lag) at once: (responses, lags, measurements, commanded axes)
+        y = np.stack([_low_pass(u, k, mean) for k, mean in RESPONSES])[:, j]
+        y -= y.mean(axis=2, keepdims=True)
+        # every measured axis on every commanded axis (a gain matrix): a robot whose axes couple
+        # (unequal wheels) turns a circle's commands, and a per-axis fit reads that rotation as a lag
+        yt = y.swapaxes(2, 3)
+        c = yt @ y  # (responses, lags, commanded, commanded)
+        b = yt @ v  # (responses, lags, commanded, measured)
+        ridge = 1e-9 * np.trace(c, axis1=2, axis2=3)[..., None, None] + 1e-300
+        explained = np.sum(b * np.linalg.solve(c + ridge * eye, b), axis=2)
+        resid = np.clip(vv - explained, 1e-9 * vv, vv)
+        # the Gaussian log-likelihood of the fit (up to constants): an axis the noise dominates
+        # (ω measured from the heading) weighs by how much it explains, not by its variance
+        score = len(v) * np.sum(np.log(resid / vv), axis=2)
         return lags, score
 
 
