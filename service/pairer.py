@@ -229,6 +229,8 @@ class Pairer:
 
     def _defer(self, obs: dict[str, Any]) -> None:
         self.counts.deferred += 1
+        if "fallbacks" in obs or "held" in obs:  # applied already; up to 64 seqs each, kept for seconds
+            obs = {k: v for k, v in obs.items() if k != "fallbacks" and k != "held"}
         self._deferred.append(obs)
         if len(self._deferred) > self.history.capacity:  # its command is about to leave the history
             self._deferred.popleft()

@@ -382,3 +382,17 @@ def codec_observe(t: float, v: np.ndarray) -> dict:
     from ffcomp.schemas import codec
 
     return codec.observe(t, v.tolist())
+
+
+def test_a_deferred_observe_keeps_the_applied_delta_v_its_notices_gave(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fallback notices are applied when the observe comes, not when its deferral ends."""
+    settled = [False]
+    monkeypatch.setattr(DelayEstimator, "settled", property(lambda self: settled[0]))
+    p = _pairer(tau_auto=True)
+    _commands(p, 10)
+    assert p.observe(_obs(50.0 + 3 * DT + TAU, fallbacks=[3])) is None and p.deferred == 1
+    assert p.observe(_obs(50.0 + 4 * DT + TAU)) is None and p.deferred == 2
+    settled[0] = True
+    released = _commands(p, 1, seq0=10, t0=50.0 + 10 * DT)
+    assert [(c.seq, c.delta_v) for c, _o in released] == [(3, (0.0, 0.0, 0.0)), (4, (0.2, 0.2, 0.2))]
+    assert p.counts.deferred_paired == 2 and p.counts.fallbacks == 1
