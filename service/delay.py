@@ -8,12 +8,13 @@ order lag T (the motors), ``v_meas(t) ≈ G·y(t − L) + b`` with ``y`` the com
 time constant T and G a full gain matrix (every measured axis on every commanded axis), and keeps
 the (T, L) of the best Gaussian log-likelihood, n·Σ log(unexplained / total variance) over the
 measured axes, summed over the recent windows with forgetting. Modelling T is what makes L the dead
-time: fitting the delay alone also absorbs the motors' lag. The lag's response is tried in two forms,
-the velocity at the measurement's stamp and its mean over the period from it (a velocity from two
-successive poses, or from encoder counts, is such a mean): one form alone fits the other kind of
-measurement best with L off by up to half a period, which is where τ would flip between two lags. The gain matrix is what keeps a robot
-whose axes couple (unequal wheels) from reading as a lag: on a circle the commands rotate, and a
-coupling between x and y turns them like a time shift does, which a per-axis gain cannot absorb.
+time: fitting the delay alone also absorbs the motors' lag. The lag's response is tried in two
+forms, the velocity at the end of a command's period and its mean over that period (a velocity
+from two successive poses, or from encoder counts, is such a mean): one form alone fits the other
+kind of measurement best with L off by up to half a period, which is where τ would flip between two
+lags. The gain matrix is what keeps a robot whose axes couple (unequal wheels) from reading as a
+lag: on a circle the commands rotate, and a coupling between x and y turns them like a time shift
+does, which a per-axis gain cannot absorb.
 The log-likelihood weighs each axis by how much of it the commands explain, so an axis the
 measurement noise dominates (ω differentiated from a noisy heading) cannot outvote the others with
 its variance.
@@ -51,12 +52,12 @@ MIN_MEAS = 100  # measurements in a window before it is used
 MIN_FIT = 50  # of them usable (a command next to each lag) after thinning
 MIN_LAG_PERIODS = 3  # shorter lags are not considered: see the module doc
 LAG_PERIODS = (0, 1, 1.5, 2, 2.5, 3, 4, 5, 6.5, 8)  # first-order time constants tried, in command periods
-# ... each as the velocity at the measurement's stamp and as its mean over the period before it
+# ... each as the velocity at the end of a command's period and as its mean over that period
 RESPONSES = tuple((k, mean) for k in LAG_PERIODS for mean in (False, True) if k or not mean)
 MEMORY = 30.0  # s: windows this old weigh 1/e in the estimate
 AGREE_PERIODS = 1.5  # a window agrees with the estimate when its best lag is this close
 HOLD_PERIODS = 0.75  # a settled τ moves only for an estimate farther than this (command periods)
-GIVE_UP_WINDOWS = 15  # "auto" never confident after this many windows: τ in use counts as settled
+GIVE_UP_WINDOWS = 15  # "auto" not confident for this many windows in a row: τ in use counts as settled
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,7 +97,7 @@ class DelayEstimator:
         self._lags: np.ndarray | None = None
         self._best = self.tau  # the lag of the summed table's minimum (whole periods)
         self._settled = not self.auto
-        self._confirmed = False  # "auto" has reached a confident estimate at least once
+        self._unconfident = 0  # windows since the last confident one (or the start)
         self._next = -math.inf
         self.state = DelayState(None, 0.0, None, 0)
 
@@ -104,8 +105,8 @@ class DelayEstimator:
     def settled(self) -> bool:
         """Whether measurements paired by time with :attr:`tau` are worth learning now: always with
         a configured τ; with auto once τ reached a confident estimate (or after ``GIVE_UP_WINDOWS``
-        windows that gave none: then τ as it is), and not while τ moves towards a new estimate in
-        several steps. A label paired a few periods off teaches the model the lag."""
+        windows in a row that gave none: then τ as it is), and not while τ moves towards a new
+        estimate in several steps. A label paired a few periods off teaches the model the lag."""
         return self._settled
 
     def reset(self) -> None:
@@ -166,9 +167,11 @@ class DelayEstimator:
                 target = self.tau
             self.tau = target if abs(target - self.tau) <= step else self.tau + math.copysign(step, target - self.tau)
             self._settled = abs(target - self.tau) <= 1e-9
-            self._confirmed = True
-        elif self.auto and not self._settled and (self._confirmed or self.state.windows >= GIVE_UP_WINDOWS):
-            self._settled = True  # no confident estimate (any more): τ stays where it is, and counts
+            self._unconfident = 0
+        elif self.auto:
+            self._unconfident += 1
+            if self._unconfident >= GIVE_UP_WINDOWS:
+                self._settled = True  # no confident estimate for long: τ stays where it is, and counts
         return self.state
 
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None

@@ -23,7 +23,7 @@ HOLD = 0.1  # s: an observe at most this far ahead of the newest command is held
 HOLD_MAX = 32  # observes held per robot
 SEQ_AHEAD = 64  # an unknown seq at most this far past the newest one is early, not wrong
 FALLBACK_WAIT = 64  # commands a fallback notice waits for its (late) command
-DEFER_RELEASE = 64  # deferred observes re-paired per command once τ settled: a burst would hold the worker
+DEFER_RELEASE = 16  # deferred observes re-paired per command once τ settled: a burst would hold the worker
 _IMPLAUSIBLE = frozenset(("ahead", "seq_t_mismatch", "seq_unknown"))
 TAU_WARN_PERIODS = 1.5  # the estimate and the configured τ this many command periods apart: an event
 
@@ -31,6 +31,7 @@ TAU_WARN_PERIODS = 1.5  # the estimate and the configured τ this many command p
 Released = tuple[tuple[Command, dict[str, Any]], ...]
 """held or deferred observes that pair now: (the command, its measurement) each"""
 _NOTHING: Released = ()  # shared: the usual answer allocates nothing (the worker runs this per message)
+_OWN_EPOCH: Any = object()  # _try's default: the epoch now (a deferred observe brings the one it came in)
 
 
 class PairingCounts:
@@ -38,7 +39,7 @@ class PairingCounts:
 
     __slots__ = ("duplicates", "early_held", "early_paired", "early_expired", "ahead", "seq_unknown",
                  "seq_t_mismatch", "no_command", "clock_steps", "clock_gaps", "clock_skipped", "fallbacks",
-                 "deferred", "deferred_paired", "deferred_expired")
+                 "deferred", "deferred_paired", "deferred_expired", "early_deferred")
 
     def __init__(self) -> None:
         for k in self.__slots__:
@@ -57,9 +58,9 @@ class Pairer:
         self.counts = PairingCounts()
         self.unpaired = 0  # observes that gave no sample, every reason together
         self._held: deque[dict[str, Any]] = deque()
-        # paired by time while "auto" τ had not settled: re-paired with the settled τ, as long as
-        # their commands are still in the history (so at most that many)
-        self._deferred: deque[dict[str, Any]] = deque()
+        # (observe, clock epoch it came in) paired by time while "auto" τ had not settled: re-paired
+        # with the settled τ, as long as their commands are still in the history (so at most that many)
+        self._deferred: deque[tuple[dict[str, Any], float | None]] = deque()
         # seq -> (commands still to wait for it, the seq whose Δv it got instead or None: v_des)
         self._fallback_wait: dict[int, tuple[int, int | None]] = {}
         self._obs_t: float | None = None  # newest observe stamp (clock-step check)
@@ -84,7 +85,7 @@ class Pairer:
 
     # ------------------------------------------------------------------ commands
     def command(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> Released:
-        """Remember a command (what predict answered); the held observes it releases."""
+        """Remember a command (what predict answered); the held and deferred observes that pair now."""
         hist = self.history
         newest = hist.newest_t
         if newest is not None:
@@ -219,8 +220,8 @@ class Pairer:
                 out.append((v, obs))
             elif v == "early":
                 keep.append(obs)
-            elif v == "deferred":
-                self.counts.early_paired += 1  # its command came; τ has not settled
+            elif v == "deferred":  # its command came, but τ has not settled
+                self.counts.early_deferred += 1
                 self._defer(obs)
             else:
                 self._give_up("early_expired")
@@ -229,9 +230,10 @@ class Pairer:
 
     def _defer(self, obs: dict[str, Any]) -> None:
         self.counts.deferred += 1
-        if "fallbacks" in obs or "held" in obs:  # applied already; up to 64 seqs each, kept for seconds
-            obs = {k: v for k, v in obs.items() if k != "fallbacks" and k != "held"}
-        self._deferred.append(obs)
+        # kept for seconds, thousands per robot: without the notices (applied already, up to 64 seqs
+        # each) and with tuples for lists, so that the garbage collector stops walking them
+        kept = {k: tuple(v) if type(v) is list else v for k, v in obs.items() if k != "fallbacks" and k != "held"}
+        self._deferred.append((kept, self._epoch))
         if len(self._deferred) > self.history.capacity:  # its command is about to leave the history
             self._deferred.popleft()
             self._give_up("deferred_expired")
@@ -241,20 +243,23 @@ class Pairer:
         out: list[tuple[Command, dict[str, Any]]] = []
         dq = self._deferred
         for _ in range(min(DEFER_RELEASE, len(dq))):
-            obs = dq.popleft()
-            v = self._try(obs)
+            obs, epoch = dq.popleft()
+            v = self._try(obs, epoch)
             if type(v) is Command:
                 self.counts.deferred_paired += 1
                 out.append((v, obs))
-            elif v == "early":  # τ got shorter than when it came: its command is still to come
-                self.counts.early_held += 1
-                self._held.append(obs)
+            elif v == "early":  # τ got shorter than when it came: its command (and the later ones') is to come
+                dq.appendleft((obs, epoch))
+                break
             else:
                 self._give_up(v)
         return tuple(out)
 
-    def _try(self, obs: dict[str, Any]) -> Command | str:
-        """The command, or the reason there is none ("early": wait for the command)."""
+    def _try(self, obs: dict[str, Any], epoch: float | None = _OWN_EPOCH) -> Command | str:
+        """The command, or the reason there is none ("early": wait for the command; "deferred":
+        wait for τ to settle)."""
+        if epoch is _OWN_EPOCH:
+            epoch = self._epoch
         hist = self.history
         t = obs["t"]
         tau = self.delay.tau
@@ -271,14 +276,14 @@ class Pairer:
             if not -tol <= lag <= tau + SEQ_SLACK:  # seq wins, but t must be plausible for it
                 return "seq_t_mismatch"
         else:
-            if not self.delay.settled:
-                return "deferred"  # tau = "auto" has no τ to pair with yet (docs/wire.md, "Delay")
             target = t - tau
             newest = hist.newest_t
             if newest is None or target > newest + tol:
                 return "early" if newest is not None and target <= newest + HOLD else "ahead"
-            if self._epoch is not None and target < self._epoch - tol and t >= self._epoch:
+            if epoch is not None and target < epoch - tol and t >= epoch:
                 return "clock_skipped"  # measured after a step/gap, its command would be from before it
+            if not self.delay.settled:
+                return "deferred"  # tau = "auto" has no τ to pair with yet (docs/wire.md, "Delay")
             i = hist.nearest(target, tol)
             if i is None:
                 return "no_command"

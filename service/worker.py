@@ -222,6 +222,7 @@ class LearningWorker:
                     for cmd, obs in slot.pairer.command(item.t, item.seq, item.state, item.delta_v):
                         self._learn(slot, cmd, obs)
                         touched.add(slot)
+                    slot.counters.unpaired = slot.pairer.unpaired  # a command can expire held/deferred ones
                 else:
                     cmd = slot.pairer.observe(item.obs)
                     slot.counters.unpaired = slot.pairer.unpaired

@@ -220,14 +220,34 @@ def test_auto_follows_the_estimate_smoothly_and_within_bounds() -> None:
     assert far.tau <= far.hi + 1e-12 and far.hi == pytest.approx(0.2)  # bounded: max(2τ, τ + 0.1 s)
 
 
-def _scripted_taus(monkeypatch: pytest.MonkeyPatch, bests: list[float]) -> list[float]:
-    """τ in use after each of the windows whose own best lag is each of ``bests``."""
-    est = DelayEstimator(0.13, 1, auto=True)
-    lags = 0.1 + DT * np.arange(8)
+def _scripted_taus(monkeypatch: pytest.MonkeyPatch, bests: list[float], tau: float = 0.13,
+                   with_settled: bool = False):
+    """τ in use after each of the windows whose own best lag is each of ``bests`` (and whether it
+    had settled then)."""
+    est = DelayEstimator(tau, 1, auto=True)
+    lags = 0.05 + DT * np.arange(16)
     script = iter(bests)
     monkeypatch.setattr(est, "_window_table", lambda *_a: (lags, ((lags - next(script)) ** 2)[None, :] * 1e6))
     cmd_t = 100.0 + DT * np.arange(10)
-    return [est.update(cmd_t, np.zeros((10, 1))) and est.tau for _ in bests]
+    taus, settled = [], []
+    for _ in bests:
+        est.update(cmd_t, np.zeros((10, 1)))
+        taus.append(est.tau)
+        settled.append(est.settled)
+    return (taus, settled) if with_settled else taus
+
+
+def test_auto_is_not_settled_while_a_move_is_interrupted(monkeypatch: pytest.MonkeyPatch) -> None:
+    """τ on its way from 100 to 150 ms: windows that disagree stop it (not confident), but the
+    samples still wait, until GIVE_UP_WINDOWS such windows in a row; then τ as it is counts."""
+    wild = [0.19, 0.06] * 10
+    bests = [0.15] * 6 + wild[:GIVE_UP_WINDOWS + 3]
+    taus, settled = _scripted_taus(monkeypatch, bests, tau=0.1, with_settled=True)
+    assert taus[5] == pytest.approx(0.13) and not settled[5]  # confident: moving, one period per window
+    stop = next(i for i in range(6, len(taus)) if taus[i] == taus[i - 1])  # the first window in doubt
+    assert taus[stop] < 0.15 - 1e-9
+    assert not any(settled[:stop + GIVE_UP_WINDOWS - 1])  # stopped mid-way: the samples still wait
+    assert settled[stop + GIVE_UP_WINDOWS - 1] and taus[-1] == taus[stop]
 
 
 def test_a_settled_auto_tau_holds_against_an_estimate_between_two_lags(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -235,9 +255,9 @@ def test_a_settled_auto_tau_holds_against_an_estimate_between_two_lags(monkeypat
     settled until the estimate is clearly nearer another lag (HOLD_PERIODS), so pairing does not
     flip a period back and forth with the noise. The windows are scripted: the rule is what is tested."""
     bests = [0.13] * 5 + [0.1356] * 20 + [0.1395] * 20  # settles at 130; just past the midpoint; clearly 140
-    taus = _scripted_taus(monkeypatch, bests)
-    assert taus[4:25] == [pytest.approx(0.13)] * 21
-    assert taus[-1] == pytest.approx(0.14)
+    taus, settled = _scripted_taus(monkeypatch, bests, with_settled=True)
+    assert taus[4:25] == [pytest.approx(0.13)] * 21 and all(settled[4:25])
+    assert taus[-1] == pytest.approx(0.14) and settled[-1]
     monkeypatch.setattr(delay_mod, "HOLD_PERIODS", 0.0)  # without the hold, the midpoint flips it
     assert _scripted_taus(monkeypatch, bests)[24] == pytest.approx(0.14)
 
@@ -281,7 +301,7 @@ def test_deferred_observes_expire_with_their_commands_and_with_a_clock_step() ->
     assert p.counts.deferred == 150 and p.deferred == 64
     p.command(50.0 + 200 * DT - 5.0, 200, _state(0), (0.0,) * 3)  # the clock steps back 5 s
     assert p.deferred == 0 and p.counts.deferred_expired == 150
-    assert p.unpaired == 150 + p.counts.clock_steps * 0
+    assert p.unpaired == 150 and p.counts.clock_steps == 1
 
 
 def test_auto_without_an_estimate_gives_up_waiting_and_pairs_with_its_tau() -> None:
@@ -396,3 +416,74 @@ def test_a_deferred_observe_keeps_the_applied_delta_v_its_notices_gave(monkeypat
     released = _commands(p, 1, seq0=10, t0=50.0 + 10 * DT)
     assert [(c.seq, c.delta_v) for c, _o in released] == [(3, (0.0, 0.0, 0.0)), (4, (0.2, 0.2, 0.2))]
     assert p.counts.deferred_paired == 2 and p.counts.fallbacks == 1
+
+
+def _settle_switch(monkeypatch: pytest.MonkeyPatch) -> list[bool]:
+    settled = [False]
+    monkeypatch.setattr(DelayEstimator, "settled", property(lambda self: settled[0]))
+    return settled
+
+
+def test_a_bad_stamp_is_refused_while_deferring_not_taken_for_the_future(monkeypatch: pytest.MonkeyPatch) -> None:
+    """While τ settles, a stamp 1000 s ahead is refused as "ahead", as it would be otherwise: it
+    must not become the newest observe stamp and make the next good one look like a clock step."""
+    _settle_switch(monkeypatch)
+    p = _pairer(tau_auto=True)
+    _commands(p, 100)
+    for k in range(20):
+        assert p.observe(_obs(50.0 + k * DT + TAU)) is None
+    assert p.observe(_obs(1050.0)) is None
+    p.observe(_obs(50.0 + 20 * DT + TAU))
+    assert p.counts.ahead == 1 and p.counts.clock_steps == 0 and p.deferred == 21 and len(p.history) == 100
+
+
+def test_a_deferred_observe_keeps_the_gap_rule_of_its_own_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a pause, a measurement whose t - τ lies before the first new command is skipped: at
+    once if τ says so when it comes, and when τ settles by the gap it came after, not a later one."""
+    settled = _settle_switch(monkeypatch)
+    p = _pairer(tau_auto=True)
+    _commands(p, 100)  # 50.00 .. 50.99
+    _commands(p, 50, t0=51.5, seq0=100)  # a pause: the first new command starts epoch 51.5
+    assert p.counts.clock_gaps == 1
+    assert p.observe(_obs(51.55)) is None and p.counts.clock_skipped == 1 and p.deferred == 0
+    assert p.observe(_obs(51.62)) is None and p.deferred == 1  # 51.52 is after the pause: deferred
+    _commands(p, 5, t0=53.0, seq0=150)  # another pause
+    p.delay.tau = 0.63  # the settled τ points the deferred one at 50.99, before its pause
+    settled[0] = True
+    assert _commands(p, 1, t0=53.05, seq0=155) == []
+    assert p.counts.clock_skipped == 2 and p.counts.deferred_paired == 0 and p.deferred == 0
+
+
+def test_held_then_deferred_observes_are_counted_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    settled = _settle_switch(monkeypatch)
+    p = _pairer(tau_auto=True)
+    _commands(p, 10)
+    settled[0] = True
+    assert p.observe(_obs(50.0 + 11 * DT + TAU)) is None and p.held == 1  # early: held
+    settled[0] = False
+    _commands(p, 3, t0=50.0 + 10 * DT, seq0=10)  # its command comes; τ moves meanwhile
+    c = p.counts
+    assert p.held == 0 and p.deferred == 1 and c.early_deferred == 1 and c.early_paired == 0
+    settled[0] = True
+    released = _commands(p, 1, t0=50.0 + 13 * DT, seq0=13)
+    assert [cmd.seq for cmd, _o in released] == [11]
+    assert c.early_held == c.early_paired + c.early_deferred + c.early_expired + p.held
+    assert c.deferred == c.deferred_paired + c.deferred_expired + p.deferred and p.unpaired == 0
+
+
+def test_a_deferred_observe_whose_command_is_still_to_come_waits_in_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    """τ settles shorter than when they came: the newest deferred ones' commands are not there yet;
+    they stay deferred (in order, not held), and pair when their commands come."""
+    settled = _settle_switch(monkeypatch)
+    p = _pairer(tau_auto=True)
+    p.delay.tau = 0.15
+    _commands(p, 20)
+    for k in range(5):
+        p.observe(_obs(50.0 + (15 + k) * DT + 0.15))  # commands 15..19, by τ = 0.15
+    assert p.deferred == 5
+    p.delay.tau = 0.05  # settles at 50 ms: they now answer commands 25..29, not sent yet
+    settled[0] = True
+    got = []
+    for j in range(20, 32):
+        got += [cmd.seq for cmd, _o in p.command(50.0 + j * DT, j, _state(j), (0.2,) * 3)]
+    assert got == [25, 26, 27, 28, 29] and p.held == 0 and p.counts.deferred_paired == 5
