@@ -28,7 +28,8 @@ that fast.
 Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
 periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
 the confidence reaches ``CONFIDENT``, towards the best lag of the summed table (whole command
-periods), by at most ``MAX_STEP`` periods per window and within [``lo``, ``hi``]; once there, it
+periods) within [``lo``, ``hi``], straight there the first time and by at most ``MAX_STEP``
+periods per window after that; once there, it
 moves again only for an estimate more than ``HOLD_PERIODS`` away. :attr:`DelayEstimator.settled`
 tells the pairer when samples paired with τ may be learned (service/pairer.py defers the others).
 Pure: numpy only, called by the learning worker (never on the predict path).
@@ -97,6 +98,7 @@ class DelayEstimator:
         self._lags: np.ndarray | None = None
         self._best = self.tau  # the lag of the summed table's minimum (whole periods)
         self._settled = not self.auto
+        self._has_settled = self._settled  # once settled, τ moves in steps of MAX_STEP periods
         self._unconfident = 0  # windows since the last confident one (or the start)
         self._next = -math.inf
         self.state = DelayState(None, 0.0, None, 0)
@@ -159,7 +161,9 @@ class DelayEstimator:
             # from both (tolerance < half a period), and the valley is lopsided (a lag longer than
             # the dead time is partly explained by a shorter time constant, a shorter one is not),
             # which pulls the refined minimum towards the longer side
-            step = MAX_STEP * period
+            # before the first settle nothing is paired by time with τ (the pairer defers), so there
+            # is nothing for steps to keep smooth, and stepping only keeps the robot from learning
+            step = MAX_STEP * period if self._has_settled else math.inf
             target = min(max(self._best, self.lo), self.hi)
             if self._settled and abs(estimate - self.tau) <= HOLD_PERIODS * period:
                 # a delay between two commands' lags would otherwise flip τ between them with the
@@ -167,11 +171,12 @@ class DelayEstimator:
                 target = self.tau
             self.tau = target if abs(target - self.tau) <= step else self.tau + math.copysign(step, target - self.tau)
             self._settled = abs(target - self.tau) <= 1e-9
+            self._has_settled |= self._settled
             self._unconfident = 0
         elif self.auto:
             self._unconfident += 1
             if self._unconfident >= GIVE_UP_WINDOWS:
-                self._settled = True  # no confident estimate for long: τ stays where it is, and counts
+                self._settled = self._has_settled = True  # no confident estimate for long: τ as it is counts
         return self.state
 
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None

@@ -209,11 +209,9 @@ def test_the_delay_estimate_finds_the_dead_time(delay: float, time_constant: flo
     assert est.tau == TAU  # not auto: the configured τ stays in use
 
 
-def test_auto_follows_the_estimate_smoothly_and_within_bounds() -> None:
+def test_auto_finds_the_delay_within_bounds() -> None:
     est = DelayEstimator(TAU, 3, auto=True)
     taus = _plant_run(est, 0.13, 30.0)
-    steps = np.abs(np.diff(taus))
-    assert steps.max() <= DT + 1e-9  # at most one period per estimate (every 2 s)
     assert abs(taus[-1] - 0.13) <= DT
     far = DelayEstimator(TAU, 3, auto=True)
     _plant_run(far, 0.35, 30.0)
@@ -237,16 +235,29 @@ def _scripted_taus(monkeypatch: pytest.MonkeyPatch, bests: list[float], tau: flo
     return (taus, settled) if with_settled else taus
 
 
+def test_auto_goes_straight_to_its_first_estimate_and_moves_smoothly_after(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Until τ first settles nothing is paired by time with it (deferred), so it goes straight to
+    the first confident estimate; once the robot learns with it, τ moves one period per window and
+    is not settled while it moves (the samples wait)."""
+    taus, settled = _scripted_taus(monkeypatch, [0.15] * 6 + [0.10] * 30, tau=0.1, with_settled=True)
+    first = next(i for i, t in enumerate(taus) if t != pytest.approx(0.1))
+    assert taus[first] == pytest.approx(0.15) and settled[first] and not any(settled[:first])
+    assert np.abs(np.diff(taus[first:])).max() <= DT + 1e-9
+    assert taus[-1] == pytest.approx(0.10) and settled[-1]
+    moving = [i for i in range(first + 1, len(taus)) if abs(taus[i] - taus[i - 1]) > 1e-9 and not settled[i]]
+    assert moving  # on its way between two estimates the samples wait
+
+
 def test_auto_is_not_settled_while_a_move_is_interrupted(monkeypatch: pytest.MonkeyPatch) -> None:
-    """τ on its way from 100 to 150 ms: windows that disagree stop it (not confident), but the
-    samples still wait, until GIVE_UP_WINDOWS such windows in a row; then τ as it is counts."""
+    """τ settled at 150 ms and on its way to 100 ms: windows that disagree stop it (not confident),
+    but the samples still wait, until GIVE_UP_WINDOWS such windows in a row; then τ as it is counts."""
     wild = [0.19, 0.06] * 10
-    bests = [0.15] * 6 + wild[:GIVE_UP_WINDOWS + 3]
+    bests = [0.15] * 6 + [0.10] * 10 + wild[:GIVE_UP_WINDOWS + 3]
     taus, settled = _scripted_taus(monkeypatch, bests, tau=0.1, with_settled=True)
-    assert taus[5] == pytest.approx(0.13) and not settled[5]  # confident: moving, one period per window
-    stop = next(i for i in range(6, len(taus)) if taus[i] == taus[i - 1])  # the first window in doubt
-    assert taus[stop] < 0.15 - 1e-9
-    assert not any(settled[:stop + GIVE_UP_WINDOWS - 1])  # stopped mid-way: the samples still wait
+    assert 0.10 + 1e-9 < taus[15] < 0.15 - 1e-9 and not settled[15]  # moving, one period per window
+    stop = next(i for i in range(16, len(taus)) if taus[i] == taus[i - 1])  # the first window in doubt
+    assert taus[stop] > 0.10 + 1e-9
+    assert not any(settled[15:stop + GIVE_UP_WINDOWS - 1])  # stopped mid-way: the samples still wait
     assert settled[stop + GIVE_UP_WINDOWS - 1] and taus[-1] == taus[stop]
 
 
