@@ -26,8 +26,15 @@ class LearnedSample(NamedTuple):
     learned: bool
 
 
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _floats(v: Any) -> list[float]:
-    return np.asarray(v, dtype=np.float64).tolist()  # float64 → Python float: exact in msgpack
+    """float64 → Python floats (exact in msgpack). The learning worker's arrays are float64
+    already: for them tolist() alone, a third of the cost (the writer builds one record per sample)."""
+    if type(v) is np.ndarray and v.dtype is _FLOAT64:
+        return v.tolist()
+    return np.asarray(v, dtype=np.float64).tolist()
 
 
 def sample_record(
