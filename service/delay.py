@@ -28,9 +28,9 @@ that fast.
 Confidence: the share of the last ``VOTES`` windows whose own best lag lies within 1.5 command
 periods of the estimate. ``tau = "auto"`` (docs/wire.md, "Delay") follows the estimate only while
 the confidence reaches ``CONFIDENT``, towards the best lag of the summed table (whole command
-periods) within [``lo``, ``hi``], straight there the first time and by at most ``MAX_STEP``
-periods per window after that; once there, it
-moves again only for an estimate more than ``HOLD_PERIODS`` away. :attr:`DelayEstimator.settled`
+periods) within [``lo``, ``hi``], straight there the first time it is confident and by at most
+``MAX_STEP`` periods per window after that; once there, it moves again only for an estimate more
+than ``HOLD_PERIODS`` away. :attr:`DelayEstimator.settled`
 tells the pairer when samples paired with τ may be learned (service/pairer.py defers the others).
 Pure: numpy only, called by the learning worker (never on the predict path).
 """
@@ -66,11 +66,11 @@ class DelayState:
     estimate: float | None
     """the dead time that best explains the recent windows (s), None until one was usable"""
     confidence: float
-    """share of the last VOTES windows within one period of the estimate"""
+    """share of the last VOTES windows within AGREE_PERIODS command periods of the estimate"""
     period: float | None
     """median command interval seen (s)"""
     windows: int
-    """windows evaluated since the last reset"""
+    """windows evaluated (a clock step's reset keeps the count)"""
 
 
 class DelayEstimator:
@@ -98,7 +98,7 @@ class DelayEstimator:
         self._lags: np.ndarray | None = None
         self._best = self.tau  # the lag of the summed table's minimum (whole periods)
         self._settled = not self.auto
-        self._has_settled = self._settled  # once settled, τ moves in steps of MAX_STEP periods
+        self._has_settled = self._settled  # once settled on a confident estimate, τ moves in steps of MAX_STEP periods
         self._unconfident = 0  # windows since the last confident one (or the start)
         self._next = -math.inf
         self.state = DelayState(None, 0.0, None, 0)
@@ -176,7 +176,9 @@ class DelayEstimator:
         elif self.auto:
             self._unconfident += 1
             if self._unconfident >= GIVE_UP_WINDOWS:
-                self._settled = self._has_settled = True  # no confident estimate for long: τ as it is counts
+                # no confident estimate for long: τ as it is counts, and the first confident one
+                # is still gone to straight (what was learned meanwhile was paired without one)
+                self._settled = True
         return self.state
 
     def _window_table(self, cmd_t: np.ndarray, cmd_u: np.ndarray, period: float | None

@@ -94,6 +94,7 @@ class Pairer:
                 self.events.append(("clock_step", f"command stamps went back {newest - t:.3f} s: a new clock epoch",
                                     {"from": newest, "to": t, "side": "predict"}))
                 self._new_epoch(t)
+                self._obs_t = None  # the observes' old stamps too: the first new one is no second step
             elif t > newest + CLOCK_STEP:  # a forward step, or a pause: commands before it are stale
                 self.counts.clock_gaps += 1
                 self._epoch = t
@@ -171,8 +172,11 @@ class Pairer:
             self._obs_t = t
             return None
         verdict = self._try(obs)
-        if (last is None or t > last) and (type(verdict) is Command or verdict not in _IMPLAUSIBLE):
-            self._obs_t = t  # a stamp no command can explain must not make the next ones look like a step
+        # a stamp no command can explain must not make the next ones look like a step, nor stop
+        # the delay estimator (it keeps its window in stamp order and drops older stamps)
+        plausible = type(verdict) is Command or verdict not in _IMPLAUSIBLE
+        if plausible and (last is None or t > last):
+            self._obs_t = t
         out: Command | None = None
         if type(verdict) is Command:
             out = verdict
@@ -186,7 +190,7 @@ class Pairer:
             self._defer(obs)
         else:
             self._give_up(verdict)
-        if self.delay.add(t, obs["v_meas"]):
+        if plausible and self.delay.add(t, obs["v_meas"]):
             ts, u = self.history.recent(t - 8.0, self.n_axes)
             self._check_tau(self.delay.update(ts, u))
         return out
@@ -252,6 +256,10 @@ class Pairer:
                 dq.appendleft((obs, epoch))
                 break
             else:
+                hist = self.history
+                if v == "no_command" and len(hist) >= hist.capacity \
+                        and obs["t"] - self.delay.tau < hist.t_of(0) - self.tolerance:
+                    v = "deferred_expired"  # its command left the history while it waited
                 self._give_up(v)
         return tuple(out)
 

@@ -151,8 +151,8 @@ def test_a_clock_step_learns_nothing_across_it_and_pairing_resumes(step: float) 
     assert across == [] and wrong == []
     assert len(learned) >= n - lag - 2 * lag - 2  # only the step's window is lost
     assert max(s for s, _ in learned) == n - 1 - lag  # pairing resumed
-    if step < 0:
-        assert p.counts.clock_steps >= 1 and p.counts.clock_skipped >= 1
+    if step < 0:  # seen by the commands first: one step, and the observes' side does not count it again
+        assert p.counts.clock_steps == 1 and p.counts.clock_skipped >= 1
     else:
         assert p.counts.clock_gaps == 1 and p.counts.clock_skipped == lag
 
@@ -220,12 +220,15 @@ def test_auto_finds_the_delay_within_bounds() -> None:
 
 def _scripted_taus(monkeypatch: pytest.MonkeyPatch, bests: list[float], tau: float = 0.13,
                    with_settled: bool = False):
-    """τ in use after each of the windows whose own best lag is each of ``bests`` (and whether it
-    had settled then)."""
+    """τ in use after each of the windows whose own best lag is each of ``bests`` (None: a window
+    that gives no estimate), and whether it had settled then."""
     est = DelayEstimator(tau, 1, auto=True)
     lags = 0.05 + DT * np.arange(16)
     script = iter(bests)
-    monkeypatch.setattr(est, "_window_table", lambda *_a: (lags, ((lags - next(script)) ** 2)[None, :] * 1e6))
+    def table(*_a):
+        best = next(script)
+        return None if best is None else (lags, ((lags - best) ** 2)[None, :] * 1e6)
+    monkeypatch.setattr(est, "_window_table", table)
     cmd_t = 100.0 + DT * np.arange(10)
     taus, settled = [], []
     for _ in bests:
@@ -246,6 +249,16 @@ def test_auto_goes_straight_to_its_first_estimate_and_moves_smoothly_after(monke
     assert taus[-1] == pytest.approx(0.10) and settled[-1]
     moving = [i for i in range(first + 1, len(taus)) if abs(taus[i] - taus[i - 1]) > 1e-9 and not settled[i]]
     assert moving  # on its way between two estimates the samples wait
+
+
+def test_after_giving_up_the_first_confident_estimate_is_still_gone_to_straight(monkeypatch: pytest.MonkeyPatch) -> None:
+    """GIVE_UP_WINDOWS windows without an estimate: τ as it is counts. When a confident estimate
+    then comes, nothing was paired with a confident τ yet, so τ goes there in one move."""
+    bests = [None] * GIVE_UP_WINDOWS + [0.2] * 6
+    taus, settled = _scripted_taus(monkeypatch, bests, tau=0.1, with_settled=True)
+    assert settled[GIVE_UP_WINDOWS - 1] and taus[GIVE_UP_WINDOWS - 1] == pytest.approx(0.1)
+    moves = [i for i in range(1, len(taus)) if abs(taus[i] - taus[i - 1]) > 1e-9]
+    assert len(moves) == 1 and taus[moves[0]] == pytest.approx(0.2) and settled[moves[0]]
 
 
 def test_auto_is_not_settled_while_a_move_is_interrupted(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -313,6 +326,27 @@ def test_deferred_observes_expire_with_their_commands_and_with_a_clock_step() ->
     p.command(50.0 + 200 * DT - 5.0, 200, _state(0), (0.0,) * 3)  # the clock steps back 5 s
     assert p.deferred == 0 and p.counts.deferred_expired == 150
     assert p.unpaired == 150 and p.counts.clock_steps == 1
+
+
+def test_a_deferred_observe_whose_command_left_the_history_counts_as_expired(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The deferred queue holds as many observes as the history holds commands, but the oldest
+    of them point τ further back: at release, those whose command has gone count as expired."""
+    settled = _settle_switch(monkeypatch)
+    p = Pairer(tau=TAU, tolerance=TOL, capacity=64, n_axes=3, tau_auto=True)
+    for k in range(200):
+        p.command(50.0 + k * DT, k, _state(k), (0.0,) * 3)
+        if k >= 10:
+            p.observe(_obs(50.0 + k * DT))  # measures command k - 10
+    assert p.deferred == 64
+    settled[0] = True
+    released = []
+    for k in range(200, 210):
+        released += p.command(50.0 + k * DT, k, _state(k), (0.0,) * 3)
+    # 190 deferred, 126 of them beyond the cap; the 64 kept measure commands 126..189, and when the
+    # first release comes (command 200) the history holds 137..200: 11 have lost their command
+    assert p.counts.no_command == 0 and p.deferred == 0
+    assert p.counts.deferred_expired == 126 + 11 and len(released) == 64 - 11
+    assert sorted(c.seq for c, _ in released) == list(range(137, 190))
 
 
 def test_auto_without_an_estimate_gives_up_waiting_and_pairs_with_its_tau() -> None:
@@ -446,6 +480,23 @@ def test_a_bad_stamp_is_refused_while_deferring_not_taken_for_the_future(monkeyp
     assert p.observe(_obs(1050.0)) is None
     p.observe(_obs(50.0 + 20 * DT + TAU))
     assert p.counts.ahead == 1 and p.counts.clock_steps == 0 and p.deferred == 21 and len(p.history) == 100
+
+
+def test_a_far_future_stamp_does_not_stop_the_delay_estimator() -> None:
+    """The estimator keeps its window in stamp order: a refused stamp 1000 s ahead, had it gone in,
+    would make every later measurement look old, and "auto" would never get another estimate."""
+    p = _pairer(tau_auto=True)
+    windows = []
+    for k in range(800):  # 8 s at 100 Hz, the bad stamp after 2 s
+        t = 50.0 + k * DT
+        p.command(t, k, _state(k), (0.0,) * 3)
+        if k >= 10:
+            p.observe(_obs(t, v_meas=[0.1 * math.sin(k / 7), 0.0, 0.0]))
+        if k == 200:
+            p.observe(_obs(1050.0))
+        windows.append(p.delay.state.windows)
+    assert p.counts.ahead == 1
+    assert windows[-1] > windows[300] > 0  # estimates went on after it
 
 
 def test_a_deferred_observe_keeps_the_gap_rule_of_its_own_epoch(monkeypatch: pytest.MonkeyPatch) -> None:
