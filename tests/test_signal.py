@@ -153,6 +153,9 @@ def test_experiment_signal_quick(tmp_path: Path) -> None:
     assert set(res) >= {"timeouts", "delay", "clock", "targets", "plan"}
     assert set(res["timeouts"]["runs"]) == {"no_timeouts", *(c + s for c in signal.CLIENTS for s in ("", "_bursts"))}
     assert set(res["delay"]) == {"130ms", "70ms"} and set(res["clock"]["runs"]) == {"no_step", "+1s", "-1s"}
+    assert set(res["delay_star"]) == {"130ms", "70ms"}  # shown, not a target
+    assert all(set(d["runs"]) == {"true_tau", "auto"} for d in res["delay_star"].values())
+    assert "### Delay on the star (not a target)" in (tmp_path / "signal.md").read_text()
     assert res["timeouts"]["runs"]["reported"]["fallbacks"] > 0
     # the verdicts are computed from the runs: recomputing them gives the same, changing a run changes them
     assert signal.targets(res) == res["targets"]

@@ -32,7 +32,7 @@ from ffcomp.sim.metrics import omni_metrics
 from ffcomp.sim.omni import TRACKING_DISTURBANCE
 from ffcomp.sim.progress import Progress
 from ffcomp.sim.setups import Backend, SSLLink, ssl_run
-from ffcomp.sim.trajectories import circle
+from ffcomp.sim.trajectories import circle, star
 
 FALLBACK_P = 0.3
 BURST = 10  # ticks of one timeout episode in the bursty variant
@@ -146,8 +146,9 @@ def _rel(x: float, ref: float) -> float:
 
 
 def _case(opts: Options, p: dict, key: int, progress: Progress, note: str, *, link: SSLLink = SSLLink(),
-          step: tuple[int, float] | None = None, eval_p0: bool = False, **backend: Any) -> dict[str, Any]:
-    traj = circle(laps=p["laps"])
+          step: tuple[int, float] | None = None, eval_p0: bool = False, path: str = "circle",
+          **backend: Any) -> dict[str, Any]:
+    traj = circle(laps=p["laps"]) if path == "circle" else star(laps=max(1, int(p["laps"])))
     be = SignalBackend(seed=seed_for(opts.seed, key, 1), **backend)
     run = ssl_run("lwpr", traj, TRACKING_DISTURBANCE, seed_for(opts.seed, 0), backend=be, link=link)
     lc = be.made[0]
@@ -200,7 +201,7 @@ def _settle(changes: list[tuple[float, float]], true_tau: float) -> float | None
 def run(opts: Options) -> dict[str, Any]:
     p = plan(opts)
     n_it = p["learn"] + p["frozen"]
-    progress = Progress((1 + 2 * len(CLIENTS) + 3 * len(TRUE_DELAYS) + 1 + len(STEPS)) * n_it, "signal")
+    progress = Progress((1 + 2 * len(CLIENTS) + 5 * len(TRUE_DELAYS) + 1 + len(STEPS)) * n_it, "signal")
     res: dict[str, Any] = {"experiment": "signal", "quick": opts.quick, "seed": opts.seed, "plan": p}
     # ---- timeouts
     t: dict[str, Any] = {"no_timeouts": _case(opts, p, 1, progress, "timeouts p=0")}
@@ -228,6 +229,19 @@ def run(opts: Options) -> dict[str, Any]:
             "tau_final": d["auto"]["tau_used"], "rel_auto": _rel(d["auto"]["eval_rmse_xy"], ref),
             "rel_misconfigured": _rel(d["misconfigured"]["eval_rmse_xy"], ref),
         }
+    # ---- the same on the star (not a target): it stops at every vertex, and a ramp looks alike one
+    # period later with a shorter motor lag, so the estimate can swap between neighbouring lags
+    res["delay_star"] = {}
+    for k, true in enumerate(TRUE_DELAYS):
+        link = SSLLink(cmd_delay=true - MEAS_DELAY, meas_delay=MEAS_DELAY)
+        d = {"true_tau": _case(opts, p, 30 + k, progress, f"star delay {true} tau=true", link=link, tau=true,
+                               path="star"),
+             "auto": _case(opts, p, 30 + k, progress, f"star delay {true} auto", link=link, tau_auto=True,
+                           path="star")}
+        res["delay_star"][f"{true * 1e3:.0f}ms"] = {
+            "true_delay": true, "runs": d, "tau_final": d["auto"]["tau_used"],
+            "tau_changes": len(d["auto"]["tau_changes"]),
+            "rel_auto": _rel(d["auto"]["eval_rmse_xy"], d["true_tau"]["eval_rmse_xy"])}
     # ---- clock steps
     ticks = circle(laps=p["laps"]).n
     at = int(ticks * 1.5)  # half-way through the second iteration (learning)
@@ -296,6 +310,16 @@ def markdown(res: dict, before: dict | None = None, before_label: str = "before"
                      round(1e3 * d["tau_final"], 1), d["settle_s"]])
     lines.append(md_table(["true delay", "RMSE τ=true", "RMSE τ=100 ms", "vs true", "RMSE auto", "vs true",
                            "estimate (ms)", "τ used at end (ms)", "settled after (s driving)"], rows, digits=4))
+    if "delay_star" in res:
+        lines += ["", "### Delay on the star (not a target)", "",
+                  "The star stops at every vertex. On a ramp, one more period of delay looks like a shorter motor "
+                  "lag, so the estimate can swap between neighbouring lags, and there one period off costs a "
+                  "lot. τ configured 100 ms:", ""]
+        header = ["true delay", "RMSE τ=true", "RMSE auto", "vs true", "τ changes", "τ used at end (ms)"]
+        lines.append(md_table(header, [
+            [name, d["runs"]["true_tau"]["eval_rmse_xy"], d["runs"]["auto"]["eval_rmse_xy"],
+             f"{100 * d['rel_auto']:+.1f} %", d["tau_changes"], round(1e3 * d["tau_final"], 1)]
+            for name, d in res["delay_star"].items()], digits=4))
     lines += ["", "### Clock steps (mid-run, learning; gaps include the 1 s pauses between iterations)", ""]
     rows = []
     for k, v in res["clock"]["runs"].items():
