@@ -94,7 +94,6 @@ class Pairer:
                 self.events.append(("clock_step", f"command stamps went back {newest - t:.3f} s: a new clock epoch",
                                     {"from": newest, "to": t, "side": "predict"}))
                 self._new_epoch(t)
-                self._obs_t = None  # the observes' old stamps too: the first new one is no second step
             elif t > newest + CLOCK_STEP:  # a forward step, or a pause: commands before it are stale
                 self.counts.clock_gaps += 1
                 self._epoch = t
@@ -123,6 +122,7 @@ class Pairer:
         self._fallback_wait.clear()
         self.delay.reset()
         self._epoch = t
+        self._obs_t = None  # the old clock's observe stamps too: the first new one is no second step
 
     def _age_fallbacks(self) -> None:
         for s in list(self._fallback_wait):
@@ -245,7 +245,7 @@ class Pairer:
     def _release_deferred(self) -> Released:
         """Re-pair the oldest deferred observes with the settled τ (their own verdicts now)."""
         out: list[tuple[Command, dict[str, Any]]] = []
-        dq = self._deferred
+        dq, hist = self._deferred, self.history
         for _ in range(min(DEFER_RELEASE, len(dq))):
             obs, epoch = dq.popleft()
             v = self._try(obs, epoch)
@@ -256,7 +256,6 @@ class Pairer:
                 dq.appendleft((obs, epoch))
                 break
             else:
-                hist = self.history
                 if v == "no_command" and len(hist) >= hist.capacity \
                         and obs["t"] - self.delay.tau < hist.t_of(0) - self.tolerance:
                     v = "deferred_expired"  # its command left the history while it waited
