@@ -37,7 +37,8 @@ from ffcomp.service.compensator import Compensator
 from ffcomp.service.errors import ConfigError, UnavailableError
 from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.recording.records import config_event, robot_event
-from ffcomp.service.recording.writer import McapRecorder
+from ffcomp.service.recording.mcapfile import COMPRESSIONS
+from ffcomp.service.recording.writer import DEFAULT_COMPRESSION, McapRecorder
 from ffcomp.service.recovery import recover
 from ffcomp.service.snapshots import Periodic, SnapshotStore
 
@@ -54,6 +55,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--no-record", action="store_true", help="do not record")
     g.add_argument("--flush-interval", type=float, default=0.1, metavar="S",
                    help="hand the log to the OS this often; a crash loses at most this much (default 0.1)")
+    g.add_argument("--log-compression", choices=sorted(COMPRESSIONS), default=DEFAULT_COMPRESSION,
+                   help=f"compression of the logs' chunks (default {DEFAULT_COMPRESSION})")
     g.add_argument("--rotate-mb", type=float, default=256.0, metavar="MB", help="start a new log file at this size (default 256)")
     g.add_argument("--rotate-minutes", type=float, default=60.0, metavar="MIN", help="... or at this age (default 60)")
     g.add_argument("--snapshot-dir", metavar="DIR", help="model snapshots here (default DATA/snapshots)")
@@ -68,6 +71,7 @@ class PersistenceOptions:
     log_dir: Path | None
     snapshot_dir: Path | None
     flush_interval: float = 0.1
+    compression: str = DEFAULT_COMPRESSION
     rotate_bytes: int = 256 * 2**20
     rotate_seconds: float = 3600.0
     snapshot_interval: float = 60.0
@@ -86,6 +90,7 @@ class PersistenceOptions:
             log_dir=None if args.no_record else Path(args.record) if args.record else data / "logs",
             snapshot_dir=None if args.no_snapshots else Path(args.snapshot_dir) if args.snapshot_dir else data / "snapshots",
             flush_interval=args.flush_interval,
+            compression=args.log_compression,
             rotate_bytes=int(args.rotate_mb * 2**20),
             rotate_seconds=args.rotate_minutes * 60.0,
             snapshot_interval=args.snapshot_interval,
@@ -122,7 +127,7 @@ class Persistence:
         o = self.opts
         if o.log_dir is not None and isinstance(self.recorder, NullRecorder):
             self.recorder = _ReportingRecorder(McapRecorder(
-                o.log_dir, flush_interval=o.flush_interval, rotate_bytes=o.rotate_bytes,
+                o.log_dir, flush_interval=o.flush_interval, compression=o.compression, rotate_bytes=o.rotate_bytes,
                 rotate_seconds=o.rotate_seconds, server_id=self.server_id, on_event=self._on_recorder_event), self)
         return self.recorder
 

@@ -37,6 +37,7 @@ YIELD_AFTER = 0.0002  # s: the longest run of items between two explicit GIL yie
 BEHIND_REST = 4.0
 """behind (the queue over half full), the worker rests this many times as long as it worked between
 two yields: it then takes at most about a fifth of the GIL, and the predicts get the rest"""
+_tuple_new = tuple.__new__
 
 
 class CommandItem(NamedTuple):
@@ -271,8 +272,9 @@ class LearningWorker:
             self.recorder.record("event", slot.robot, {"v": 1, "event": "restored", "message": message,
                                                        "detail": {"n": slot.n}}, time.time_ns())
         if self._recording:  # the arrays are fresh per sample: the recorder may keep them as they are
-            self._learned.append(LearnedSample(slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state, delta_v,
-                                               v_meas, res.label, res.error, res.learned))
+            # tuple.__new__: the same LearnedSample without its Python-level constructor (one per sample)
+            self._learned.append(_tuple_new(LearnedSample, (slot.robot, slot.n, cmd.t, obs["t"], cmd.seq, cmd.state,
+                                                            delta_v, v_meas, res.label, res.error, res.learned)))
 
     def _pairing_events(self, slot: RobotSlot) -> None:
         events, slot.pairer.events = slot.pairer.events, []

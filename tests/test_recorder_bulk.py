@@ -10,7 +10,8 @@ import pytest
 
 from ffcomp.service.recording import McapRecorder
 from ffcomp.service.recording.reader import LogSet
-from ffcomp.service.recording.records import sample_record
+from ffcomp.schemas import codec
+from ffcomp.service.recording.records import LearnedSample, encode_sample, sample_record, sample_record_of
 
 
 def _canonical(x):
@@ -158,3 +159,32 @@ def test_record_samples_refuses_what_is_not_a_batch_and_queues_nothing_for_no_sa
     rec.record_samples([sample], 7)
     rec.close()
     assert [(r.kind, r.log_time_ns) for r in LogSet.of([tmp_path]).records()] == [("sample", 7)]
+
+
+def _full_sample(rng, **over):
+    values = {"robot": "r1", "n": int(rng.integers(1, 2**40)), "t_cmd": float(rng.normal()),
+              "t_meas": float(rng.normal()), "seq": int(rng.integers(-2**40, 2**40)),
+              "state": rng.normal(size=int(rng.integers(1, 20))), "learned": bool(rng.integers(0, 2))}
+    m = int(rng.integers(1, 20))
+    for name in ("delta_v", "v_meas", "label", "error"):
+        values[name] = rng.normal(size=m) * 10.0 ** float(rng.integers(-300, 300))
+    values["label"][0] = -0.0
+    values["error"][-1] = float(["inf", "-inf", "nan", "0"][int(rng.integers(0, 4))])
+    values.update(over)
+    return LearnedSample(**values)
+
+
+@pytest.mark.parametrize("over", [
+    {},  # the learning worker's types: the fast path
+    {"n": np.int64(7)}, {"seq": np.int32(-3)}, {"t_cmd": np.float64(1.5)}, {"t_meas": 2}, {"learned": np.bool_(True)},
+    {"state": [0.5, 1.0]}, {"v_meas": [0.5, 1.0, 2.0]}, {"delta_v": np.arange(3)}, {"v_meas": np.ones(3, dtype=np.float32) / 3},
+    {"error": np.zeros((2, 3))},
+], ids=lambda o: ",".join(f"{k}:{type(v).__name__}" for k, v in o.items()) or "worker")
+def test_encode_sample_gives_the_codecs_bytes_for_any_values(over):
+    """The writer's sample encoding is byte for byte the codec's encoding of sample_record, whatever
+    the values' types: the fast path for the worker's own types, the general one for the rest."""
+    rng = np.random.default_rng(11)
+    encode = codec.encoder()
+    for _ in range(200):
+        s = _full_sample(rng, **over)
+        assert encode_sample(s, encode) == codec.encode(sample_record_of(s[1:]))

@@ -54,3 +54,24 @@ def test_recorder_stats_include_snapshots_and_recovery(tmp_path):
     assert st["recovery"]["robots"] == 0 and st["snapshots"]["written"] == 0 and st["written"] == 0
     rec.close()
     assert rec.stats()["written"] == 1  # the "restore" event
+
+
+@pytest.mark.parametrize("choice, chunks", [(None, "zstd"), ("lz4", "lz4"), ("none", "")])
+def test_log_compression_flag_sets_the_chunks_compression(tmp_path, choice, chunks):
+    from mcap.reader import make_reader
+
+    flags = ["--log-compression", choice] if choice else []
+    o = PersistenceOptions.from_args(_args("--data", str(tmp_path), "--no-snapshots", *flags))
+    rec = Persistence(o).open_recorder()
+    rec.record("event", None, {"v": 1, "event": "probe", "message": "x", "detail": {}}, 1)
+    rec.close()
+    (path,) = (tmp_path / "logs").glob("*.mcap")
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert {c.compression for c in summary.chunk_indexes} == {chunks}
+
+
+def test_unknown_log_compression_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        _args("--log-compression", "gzip")
+    assert "invalid choice: 'gzip'" in capsys.readouterr().err

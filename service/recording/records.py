@@ -4,7 +4,7 @@ Using these keeps what the server writes and what replay/recovery read in one pl
 """
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -110,3 +110,20 @@ def config_event(
             "restored": bool(restored),
         },
     )
+
+
+def encode_sample(sample: Sequence[Any], encode: Callable[[Any], bytes]) -> bytes:
+    """``encode(sample_record_of(sample[1:]))`` for a LearnedSample (or a plain tuple of its fields):
+    the same bytes, cheaper for what the learning worker hands over (Python ints,
+    floats and bools, float64 arrays), because the writer encodes one per learned sample and
+    sample_record's conversions were most of that. Anything else goes the general way."""
+    _robot, n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned = sample
+    a, f = np.ndarray, _FLOAT64
+    if (type(n) is int and type(seq) is int and type(t_cmd) is float and type(t_meas) is float
+            and type(learned) is bool and type(state) is a and state.dtype is f and type(delta_v) is a
+            and delta_v.dtype is f and type(v_meas) is a and v_meas.dtype is f and type(label) is a
+            and label.dtype is f and type(error) is a and error.dtype is f):
+        return encode({"v": 1, "n": n, "t_cmd": t_cmd, "t_meas": t_meas, "seq": seq, "state": state.tolist(),
+                       "delta_v": delta_v.tolist(), "v_meas": v_meas.tolist(), "label": label.tolist(),
+                       "error": error.tolist(), "learned": learned})
+    return encode(sample_record_of(sample[1:]))

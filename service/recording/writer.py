@@ -4,7 +4,7 @@ The producers (the server's threads) only queue what they record: ``record()`` a
 message, its channel and its time to a deque (no lock, no encoding, no I/O); ``record_pair()`` does
 it once for a request and its reply; ``record_samples()`` queues learning samples' values as they
 are. One writer thread takes what is queued, encodes dicts with the schemas codec (msgpack; a
-sample's values through records.sample_record_of), takes wire payloads as they are, and logs each
+sample's values through records.encode_sample), takes wire payloads as they are, and logs each
 to the current file (mcapfile.py: Foxglove's SDK frames, indexes and compresses). Every
 ``flush_interval`` the open chunk is written out, so a crashed process loses at most the last
 interval. Files rotate by size and age: the next file is opened, then the old one closed.
@@ -24,20 +24,21 @@ import uuid
 from collections import deque
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 from ffcomp import schemas
 from ffcomp.schemas import codec
 from ffcomp.service.recording.errors import BadRecordError, RecordingConfigError
 from ffcomp.service.recording.layout import RECORD_SHAPES, bad_record, log_file_name, topic_for
 from ffcomp.service.recording.mcapfile import McapFile, write_options
-from ffcomp.service.recording.records import LearnedSample, sample_record_of
+from ffcomp.service.recording.records import LearnedSample, encode_sample
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 # zstd level of the live log: level 1 compresses our chunks faster than the default 3, for
 # slightly larger files
 ZSTD_LEVEL = 1
+DEFAULT_COMPRESSION = "zstd"
 SLICE = 128  # records logged per step of the writer, which yields the GIL between steps (p99 of predict)
 WAKE_AT = 1024  # queued records that wake the writer before the next flush (at high rates; each wake costs)
 _U64_MAX = 2**64 - 1
@@ -56,13 +57,12 @@ class _Channel:
         self.metadata = {"kind": kind} if robot is None else {"kind": kind, "robot": robot}
 
 
-class _Entry(NamedTuple):
-    """One queued record: its channel, the message (wire bytes, a record dict, or a
-    LearnedSample the writer thread turns into its record) and its log time."""
-
-    channel: _Channel
-    message: bytes | dict[str, Any] | LearnedSample
-    log_time_ns: Any  # an int from the server; anything else is counted and skipped by the writer
+_Entry = tuple[_Channel, "bytes | dict[str, Any] | LearnedSample", Any]
+"""One queued record: (channel, message, log time). The message: wire bytes, a record dict, or a
+LearnedSample the writer thread turns into its record; the log time: an int from the server
+(anything else is counted and skipped by the writer). A plain tuple, not a NamedTuple: the
+producers build one or two per message on the server's hot threads, where a NamedTuple's
+constructor costs several times a tuple's."""
 
 
 @lru_cache(maxsize=None)
@@ -96,7 +96,7 @@ class McapRecorder:
         rotate_seconds: float = 3600.0,
         queue_size: int = 100_000,
         chunk_size: int = 1024 * 1024,
-        compression: str = "zstd",
+        compression: str = DEFAULT_COMPRESSION,
         zstd_level: int = ZSTD_LEVEL,
         retry_interval: float = 1.0,
         fsync: bool = False,
@@ -179,7 +179,7 @@ class McapRecorder:
         if len(q) >= self.queue_size or self._closed:
             self._drop()
             return
-        q.append(_Entry(ch, message, log_time_ns))
+        q.append((ch, message, log_time_ns))
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -192,7 +192,7 @@ class McapRecorder:
         if len(q) + 1 >= self.queue_size or self._closed:
             self._drop(2)
             return
-        q.extend((_Entry(ch, request, log_time_ns), _Entry(ch2, reply, log_time_ns)))  # atomic: the pair stays whole
+        q.extend(((ch, request, log_time_ns), (ch2, reply, log_time_ns)))  # atomic: the pair stays whole
         if len(q) >= WAKE_AT:
             self._wake.set()
 
@@ -210,12 +210,12 @@ class McapRecorder:
             self._drop(len(samples))
             return
         channels = self._channels
-        entries = []
+        entries: list[_Entry] = []
         for s in samples:  # every channel first: a bad robot id refuses the whole batch, queues none of it
             if not isinstance(s, tuple):
                 raise BadRecordError(f"a sample is a tuple, got {type(s).__name__}")
             ch = channels.get(("sample", s[0])) or self._channel("sample", s[0])
-            entries.append(_Entry(ch, s, log_time_ns))
+            entries.append((ch, s, log_time_ns))
         q.extend(entries)  # atomic: nothing gets in between
         if len(q) >= WAKE_AT:
             self._wake.set()
@@ -347,11 +347,13 @@ class McapRecorder:
 
     def _log_queued(self, n: int) -> None:
         popleft, encode = self._queue.popleft, self._encode
+        # the open file's loggers, read once: only this thread opens, fails or rotates files
+        loggers = self._file.loggers if self._file is not None else {}
         for _ in range(n):
             ch, message, t = popleft()
             try:
                 if type(message) is not bytes:
-                    message = encode(sample_record_of(message[1:]) if isinstance(message, tuple) else message)
+                    message = encode_sample(message, encode) if isinstance(message, tuple) else encode(message)
             except Exception as exc:  # a server bug: count it, go on
                 self._encode_error(f"cannot encode {ch.kind} for {ch.robot}: {exc}")
                 continue
@@ -360,7 +362,21 @@ class McapRecorder:
                 if t is None:
                     self._encode_error(f"bad log time for {ch.kind} of {ch.robot}")
                     continue
-            self._log(ch, message, t)
+            log = loggers.get(ch.id)
+            if log is None:  # no file, or a channel new to it: the general path opens and declares
+                self._log(ch, message, t)
+                loggers = self._file.loggers if self._file is not None else {}
+                continue
+            try:  # the common case, inline: one call less per record
+                log(message, t)
+            except Exception as exc:  # the SDK refused it: the file is done for
+                self._pending += 1
+                self._fail(exc)
+                loggers = {}
+                continue
+            self._pending += 1
+            if t > self._last_log_time_ns:
+                self._last_log_time_ns = t
 
     def _log(self, ch: _Channel, data: bytes, t: int) -> None:
         f = self._file
