@@ -12,7 +12,8 @@ Helpers (plain functions, import them with ``from conftest import ...`` or use t
 * ``start_server(port, *extra_args, env=None, prefix="ffcomp", ready_timeout=60.0) -> ServerProcess``
       launches ``[sys.executable, "-m", "ffcomp", "serve", "--listen", f"tcp/127.0.0.1:{port}",
       *extra_args]`` (``--prefix`` is added when prefix is not the default), output to a log file,
-      ``FFCOMP_DATA`` set to a fresh temporary directory (``.data_dir``; override through env),
+      ``FFCOMP_DATA`` set to a fresh temporary directory (``.data_dir``; override through env;
+      removed with the output file when the whole session passes),
       and waits (bounded) until the server's liveliness token ``<prefix>/server/*`` is visible.
       Raises ServerNotReady (a RuntimeError) with the log tail if the server exits or does not come
       up in time. ``ServerProcess`` is ffcomp.service.process.ServerProcess (``.proc``, ``.port``,
@@ -43,6 +44,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -120,6 +122,20 @@ class ServerProcess(process.ServerProcess):
     data_dir: Path | None = None  # FFCOMP_DATA of the server (logs/, snapshots/)
 
 
+_TEMPORARY: list[Path] = []
+"""data directories and output files start_server made; removed when the session passes (a failed
+one keeps them to look at)"""
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if exitstatus == 0:
+        for path in _TEMPORARY:
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+
+
 def wait_for_server(port: int, prefix: str = "ffcomp", timeout: float = 60.0) -> None:
     """Bounded wait until a liveliness token ``<prefix>/server/*`` is visible on ``port`` (for a
     server started some other way than start_server)."""
@@ -133,10 +149,15 @@ def start_server(port: int | None = None, *extra_args: str, env: dict[str, str] 
     args = ["--prefix", prefix] if prefix != "ffcomp" else []
     args += list(extra_args)
     # Recordings and snapshots go to a fresh directory per server unless the caller chooses one.
-    full_env = {"FFCOMP_DATA": tempfile.mkdtemp(prefix=f"ffcomp-data-{port}-"), **(env or {})}
+    full_env = dict(env or {})
+    if "FFCOMP_DATA" not in full_env:
+        full_env["FFCOMP_DATA"] = tempfile.mkdtemp(prefix=f"ffcomp-data-{port}-")
+        _TEMPORARY.append(Path(full_env["FFCOMP_DATA"]))
     server = ServerProcess(args, port=port, prefix=prefix, env=full_env, cwd=REPO)
     server.data_dir = Path(full_env["FFCOMP_DATA"])
     server.start()
+    if server.log_path is not None:
+        _TEMPORARY.append(server.log_path)
     try:
         server.wait_ready(ready_timeout)
     except BaseException:
