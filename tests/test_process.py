@@ -13,7 +13,8 @@ from ffcomp.service.process import ServerNotReady, ServerProcess, serve
 
 
 def test_serve_returns_a_server_that_answers_and_stops_cleanly(tmp_path) -> None:
-    srv = serve(["--fleet", str(TEST_FLEET), "--data", str(tmp_path / "data"), "--server-id", "helper"])
+    srv = serve(["--fleet", str(TEST_FLEET), "--data", str(tmp_path / "data"), "--server-id", "helper"],
+                log_path=tmp_path / "server.log")
     try:
         assert srv.alive()
         s = open_client(srv.port)
@@ -33,7 +34,8 @@ def test_a_server_that_exits_before_serving_is_reported_with_its_output(tmp_path
     bad.write_text("[classes.x]\npreset = \"no_such_preset\"\n")
     start = time.monotonic()
     with pytest.raises(ServerNotReady, match="exited with code") as err:
-        serve(["--fleet", str(bad), "--data", str(tmp_path / "data")], ready_timeout=60.0)
+        serve(["--fleet", str(bad), "--data", str(tmp_path / "data")], ready_timeout=60.0,
+              log_path=tmp_path / "server.log")
     assert "no_such_preset" in str(err.value) and time.monotonic() - start < 60.0
 
 
