@@ -77,6 +77,7 @@ def test_all_quick_end_to_end(tmp_path):
     for name in ("tracking", "malfunction", "ramp", "drift"):
         nh = json.loads((out / f"{name}.json").read_text())["no_harm"]
         assert nh["checked"] > 0 and nh["worst_ratio"] > 0 and isinstance(nh["met"], bool)
+        assert max(b["worst_ratio"] for b in nh["by_learner"].values()) == nh["worst_ratio"]
     # the guard's state and the clip counters reach the experiment JSON
     assert set(lw["stats_last"][0]["guard"]) >= {"gain", "evidence"} and "error_clipped" in lw["stats_last"][0]["clips"]
     # the experiments run the shipped preset (no deviation) for the plain learners
@@ -145,3 +146,18 @@ def test_ramp_quick_splits_the_drift_and_the_imu_learner_reaches_the_oracle():
     assert 40 < bounds["isotropic"] < 55 and 20 < bounds["anisotropic"] < 30
     text = ramp.markdown(res)
     assert "### isotropic creep (headline)" in text and "### Both creep models" in text
+
+
+def test_no_harm_names_each_learners_own_worst_and_judges_no_baseline():
+    from ffcomp.sim.experiments.common import no_harm
+
+    def rows(*ratios):
+        return [{"vel_rmse": [r, 1.0]} for r in ratios]
+
+    cases = {"a": {"none": [rows(1.0, 1.0)], "pd": [rows(9.0, 9.0)], "lwpr": [rows(0.5, 1.04)], "rls": [rows(0.9, 1.2)]},
+             "b": {"none": [rows(1.0, 1.0)], "lwpr": [rows(1.01, 0.2)], "rls": [rows(1.1, 0.3)]}}
+    nh = no_harm(cases)
+    assert not nh["met"] and nh["worst_ratio"] == pytest.approx(1.2) and nh["where"] == "a.rls.seed0.it2.axis0"
+    assert set(nh["by_learner"]) == {"lwpr", "rls"}  # pd and none are baselines, never judged
+    assert nh["by_learner"]["lwpr"] == {"met": True, "worst_ratio": pytest.approx(1.04), "where": "a.lwpr.seed0.it2.axis0"}
+    assert nh["by_learner"]["rls"]["met"] is False and nh["checked"] == 16

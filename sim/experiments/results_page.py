@@ -294,10 +294,19 @@ def _no_harm_text(experiments: dict) -> str:
         if nh:
             rows.append([name, "met" if nh["met"] else "NOT met", f"{nh['worst_ratio']:.3f}", nh["where"],
                          nh["checked"], "; ".join(nh["exempted_over_bound"]) or "–"])
+    learners = sorted({c for res in experiments.values() for c in (res.get("no_harm") or {}).get("by_learner", {})})
+    per = []
+    for name, res in experiments.items():
+        by = (res.get("no_harm") or {}).get("by_learner")
+        if by:
+            per.append([name] + [f"{by[c]['worst_ratio']:.3f}" + ("" if by[c]["met"] else " ✗") if c in by else "–"
+                                 for c in learners])
     return ("## Do no harm\n\nEvery learner, seed, iteration and axis against the uncompensated robot in the same "
             "iteration (bound 1.05; axes 0–2 = vx, vy, ω; tracked: v, ω). In the malfunction run the first "
             "iteration after each abrupt change (the failure, and the repair) is exempt.\n\n"
-            + md_table(["experiment", "verdict", "worst ratio", "where", "checks", "exempt and over the bound"], rows) + "\n")
+            + md_table(["experiment", "verdict", "worst ratio", "where", "checks", "exempt and over the bound"], rows)
+            + ("\n\nEach learner's own worst ratio (✗: over the bound; the verdict above is the worst of them):\n\n"
+               + md_table(["experiment", *learners], per) if per else "") + "\n")
 
 
 def _presets_text(tr: dict, mf: dict, rp: dict) -> str:
