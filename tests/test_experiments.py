@@ -161,3 +161,7 @@ def test_no_harm_names_each_learners_own_worst_and_judges_no_baseline():
     assert set(nh["by_learner"]) == {"lwpr", "rls"}  # pd and none are baselines, never judged
     assert nh["by_learner"]["lwpr"] == {"met": True, "worst_ratio": pytest.approx(1.04), "where": "a.lwpr.seed0.it2.axis0"}
     assert nh["by_learner"]["rls"]["met"] is False and nh["checked"] == 16
+    cases["b"]["sogp"] = [rows(float("nan"), 0.5)]  # an error that went NaN counts as harm
+    nh = no_harm(cases)
+    assert nh["worst_ratio"] == float("inf") and nh["by_learner"]["sogp"] == {
+        "met": False, "worst_ratio": float("inf"), "where": "b.sogp.seed0.it1.axis0"}

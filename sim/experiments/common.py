@@ -83,6 +83,8 @@ def no_harm(cases: dict[str, dict[str, list[list[dict]]]], baseline: str = "none
                     base = by[baseline][s][i][key]
                     for axis, (v, b) in enumerate(zip(row[key], base)):
                         ratio = v / b if b > 0 else (1.0 if v == 0 else float("inf"))
+                        if ratio != ratio:  # a NaN error (the learner blew up) is harm, not a pass
+                            ratio = float("inf")
                         if exempt is not None and exempt(case, ctrl, i + 1):
                             if ratio > NO_HARM_RATIO:
                                 exempted.append(f"{case}.{ctrl}.seed{s}.it{i + 1}.axis{axis}: {ratio:.3f}")
