@@ -51,19 +51,15 @@ def sample_record(
     learned: bool,
 ) -> dict[str, Any]:
     """The "sample" record of the n-th sample given to Compensator.learn (1-based)."""
-    return {
-        "v": 1,
-        "n": int(n),
-        "t_cmd": float(t_cmd),
-        "t_meas": float(t_meas),
-        "seq": int(seq),
-        "state": _floats(state),
-        "delta_v": _floats(delta_v),
-        "v_meas": _floats(v_meas),
-        "label": _floats(label),
-        "error": _floats(error),
-        "learned": bool(learned),
-    }
+    return _record(int(n), float(t_cmd), float(t_meas), int(seq), _floats(state), _floats(delta_v),
+                   _floats(v_meas), _floats(label), _floats(error), bool(learned))
+
+
+def _record(n: int, t_cmd: float, t_meas: float, seq: int, state: list[float], delta_v: list[float],
+            v_meas: list[float], label: list[float], error: list[float], learned: bool) -> dict[str, Any]:
+    """The sample record's layout, from values already of its types (the one place it is spelt)."""
+    return {"v": 1, "n": n, "t_cmd": t_cmd, "t_meas": t_meas, "seq": seq, "state": state, "delta_v": delta_v,
+            "v_meas": v_meas, "label": label, "error": error, "learned": learned}
 
 
 def sample_record_of(values: Sequence[Any]) -> dict[str, Any]:
@@ -123,7 +119,6 @@ def encode_sample(sample: Sequence[Any], encode: Callable[[Any], bytes]) -> byte
             and type(learned) is bool and type(state) is a and state.dtype is f and type(delta_v) is a
             and delta_v.dtype is f and type(v_meas) is a and v_meas.dtype is f and type(label) is a
             and label.dtype is f and type(error) is a and error.dtype is f):
-        return encode({"v": 1, "n": n, "t_cmd": t_cmd, "t_meas": t_meas, "seq": seq, "state": state.tolist(),
-                       "delta_v": delta_v.tolist(), "v_meas": v_meas.tolist(), "label": label.tolist(),
-                       "error": error.tolist(), "learned": learned})
+        return encode(_record(n, t_cmd, t_meas, seq, state.tolist(), delta_v.tolist(), v_meas.tolist(),
+                              label.tolist(), error.tolist(), learned))
     return encode(sample_record_of(sample[1:]))

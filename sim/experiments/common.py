@@ -70,8 +70,8 @@ def no_harm(cases: dict[str, dict[str, list[list[dict]]]], baseline: str = "none
     ``cases``: case → controller → per seed the iteration rows (each with ``key``: RMSE per axis).
     Only the learners are judged (not the baselines). ``exempt(case, controller, iteration)`` may
     excuse an iteration (e.g. the first after an abrupt failure); exempt ones are listed."""
-    worst, where, exempted, n = 0.0, None, [], 0
-    per_learner: dict[str, tuple[float, str | None]] = {}  # its own worst: which learners ever harm
+    exempted, n = [], 0
+    per_learner: dict[str, tuple[float, str]] = {}  # its own worst: which learners ever harm
     for case, by in cases.items():
         if baseline not in by:
             continue
@@ -90,11 +90,9 @@ def no_harm(cases: dict[str, dict[str, list[list[dict]]]], baseline: str = "none
                                 exempted.append(f"{case}.{ctrl}.seed{s}.it{i + 1}.axis{axis}: {ratio:.3f}")
                             continue
                         n += 1
-                        at = f"{case}.{ctrl}.seed{s}.it{i + 1}.axis{axis}"
-                        if ratio > worst:
-                            worst, where = ratio, at
-                        if ratio > per_learner.get(ctrl, (-1.0, None))[0]:
-                            per_learner[ctrl] = (ratio, at)
+                        if ctrl not in per_learner or ratio > per_learner[ctrl][0]:
+                            per_learner[ctrl] = (ratio, f"{case}.{ctrl}.seed{s}.it{i + 1}.axis{axis}")
+    worst, where = max(per_learner.values(), key=lambda w: w[0]) if per_learner else (0.0, None)
     return {"met": n > 0 and worst <= NO_HARM_RATIO, "worst_ratio": worst, "where": where, "bound": NO_HARM_RATIO,
             "checked": n, "exempted_over_bound": exempted,
             "by_learner": {c: {"met": r <= NO_HARM_RATIO, "worst_ratio": r, "where": at}
