@@ -127,6 +127,9 @@ def test_a_cleanly_closed_file_after_shutdown_snapshots_is_skipped(tmp_path):
         _snapshot(store, sim, rid, rec)
         rec.record("event", rid, {"v": 1, "event": "snapshot", "detail": {"n": sim.robots[rid].n}}, time.time_ns())
     rec.record("event", None, {"v": 1, "event": "stop"}, time.time_ns())
+    # a summary record after the snapshots (the worker writes them every summary interval, from
+    # the published model) reports; it needs no rebuild
+    rec.record("summary", "a", {"v": 1, "robot": "a", "samples": sim.robots["a"].n}, time.time_ns())
     rec.close()
     res = recover(snaps, logs)
     assert res.skipped_files == 1 and res.files == []

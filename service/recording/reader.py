@@ -86,13 +86,15 @@ def _has_summary(path: Path) -> bool:
 
 
 STATE_EVENTS = frozenset({"config", "reset", "freeze", "unfreeze"})  # events that change a rebuild
+REPORT_KINDS = frozenset({"summary"})  # records that report on a model and are never replayed
 
 
 def covered_by(path: str | Path, taken_ns: dict[str, int]) -> bool:
     """True if a cleanly closed file holds nothing a rebuild needs after snapshots taken at
     ``taken_ns`` (robot → wall time ns): for every robot in it, no sample, request, reply or
     observation after its snapshot and no state-changing event after it (read through the
-    seeking reader, by topic and time).
+    seeking reader, by topic and time). Summary records say nothing a rebuild reads: a robot's
+    summaries after its snapshot (the worker writes them every summary interval) do not count.
     Files without a summary (a crashed writer) are never covered."""
     try:
         with open(path, "rb") as f:
@@ -103,8 +105,8 @@ def covered_by(path: str | Path, taken_ns: dict[str, int]) -> bool:
             topics: dict[str, list[str]] = {}  # robot -> its topics in this file
             for ch in summary.channels.values():
                 parsed = parse_topic(ch.topic)
-                if parsed is None or parsed[1] is None:
-                    continue  # server events and foreign topics say nothing about a model
+                if parsed is None or parsed[1] is None or parsed[0] in REPORT_KINDS:
+                    continue  # server events, reports and foreign topics say nothing about a model
                 if parsed[1] not in taken_ns:
                     return False  # a robot without a snapshot needs every file
                 topics.setdefault(parsed[1], []).append(ch.topic)
