@@ -9,8 +9,7 @@ are written down in docs/wire.md, "Pairing rules".
 from __future__ import annotations
 
 import bisect
-from collections import deque
-from itertools import islice
+from array import array
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,59 +32,81 @@ class Command:
 class CommandHistory:
     """Bounded, time-ordered history of one robot's commands.
 
-    Stored column-wise (stamps, seqs, states, Δv in four deques) rather than as Command objects:
-    floats, ints, numpy arrays and tuples of floats are not tracked by Python's cyclic garbage
-    collector, so a server holding thousands of commands per robot adds nothing to a full
-    collection (Command objects in the histories made full collections long enough to stall the
-    predicts that wait for them). ``match``/``by_seq`` build the Command
-    they return.
+    Stored column-wise in containers whose elements Python's cyclic garbage collector does not
+    visit: stamps, seqs and Δv in ``array.array`` (Δv flat, ``len(Δv)`` floats per command), the
+    used flags in a ``bytearray``, states as the rows of a numpy array. A full collection walks every element of a tracked container, even of one holding only
+    floats, so with histories held in deques a full collection grew with every command held by
+    any robot, and with many robots its pauses stalled the predicts waiting behind it
+    (``bench/gc_history.py`` measures both).
+    ``match``/``by_seq`` build the Command they return (its state a copy of the stored row, its Δv
+    a tuple of floats).
+
+    The live commands are positions [lo, hi) of every column; evicting moves ``lo`` on, and the
+    dead prefix is cut off once it is as long as the capacity (a copy per ``capacity`` commands).
     """
 
     def __init__(self, capacity: int = 2048) -> None:
         if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
             raise ConfigError(f"capacity must be an integer >= 1, got {capacity!r}")
         self.capacity = int(capacity)
-        self._times: deque[float] = deque()
-        self._seqs: deque[int] = deque()
-        self._states: deque[np.ndarray] = deque()
-        self._dvs: deque[Any] = deque()
-        self._used: deque[bool] = deque()  # learned already: a command is labelled once (docs/wire.md)
         self.out_of_order = 0  # commands that arrived with an older stamp than the newest one
+        self._rows = 2 * self.capacity + 1  # room for the live window and a dead prefix
+        self._states: np.ndarray | None = None  # (rows, len(state)), from the first command
+        self._width = 0  # len(Δv), from the first command
+        self.clear()
 
     def __len__(self) -> int:
-        return len(self._times)
+        return self._hi - self._lo
 
     def add(self, cmd: Command) -> None:
         self.add_values(cmd.t, cmd.seq, cmd.state, cmd.delta_v)
 
     def add_values(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> None:
-        """Like add(Command(...)) without the object. ``delta_v``: an array or a tuple of floats
-        (a list would be a tracked object again)."""
-        times = self._times
-        if times and t < times[-1]:
+        """Like add(Command(...)) without the object. ``state`` and ``delta_v``: sequences of
+        floats of the same lengths for every command of the history."""
+        states, m = self._states, self._width
+        if states is None:
+            states = self._states = np.empty((self._rows, len(state)))
+            m = self._width = len(delta_v)
+        elif len(delta_v) != m:
+            raise ValueError(f"Δv of {len(delta_v)} values in a history of {m}")
+        if self._hi == self._rows:
+            self._compact()
+        times, lo, hi = self._times, self._lo, self._hi
+        if hi > lo and t < times[-1]:
             # Rare (reordered network delivery): keep order by inserting in place.
             self.out_of_order += 1
-            i = bisect.bisect_right(times, t)
+            i = bisect.bisect_right(times, t, lo, hi)
             times.insert(i, t)
             self._seqs.insert(i, seq)
-            self._states.insert(i, state)
-            self._dvs.insert(i, delta_v)
-            self._used.insert(i, False)
+            self._used.insert(i, 0)
+            self._dvs[i * m:i * m] = array("d", delta_v)
+            states[i + 1:hi + 1] = states[i:hi]
         else:
+            i = hi
             times.append(t)
             self._seqs.append(seq)
-            self._states.append(state)
-            self._dvs.append(delta_v)
-            self._used.append(False)
-        while len(times) > self.capacity:
-            times.popleft()
-            self._seqs.popleft()
-            self._states.popleft()
-            self._dvs.popleft()
-            self._used.popleft()
+            self._used.append(0)
+            self._dvs.extend(delta_v)
+        states[i] = state
+        self._hi = hi + 1
+        if self._hi - lo > self.capacity:
+            self._lo = lo + 1
+
+    def _compact(self) -> None:
+        """Cut the dead prefix: the live window moves to position 0."""
+        lo, hi = self._lo, self._hi
+        for column in (self._times, self._seqs, self._used):
+            del column[:lo]
+        del self._dvs[:lo * self._width]
+        if self._states is not None:
+            self._states[:hi - lo] = self._states[lo:hi]
+        self._lo, self._hi = 0, hi - lo
 
     def _command(self, i: int) -> Command:
-        return Command(self._times[i], self._seqs[i], self._states[i], self._dvs[i])
+        j, m = self._lo + i, self._width
+        assert self._states is not None
+        return Command(self._times[j], self._seqs[j], self._states[j].copy(), tuple(self._dvs[j * m:j * m + m]))
 
     def match(self, t_meas: float, tau: float, tolerance: float) -> Command | None:
         """The command nearest to t_meas − tau, or None if none lies within tolerance."""
@@ -94,21 +115,20 @@ class CommandHistory:
 
     def nearest(self, target: float, tolerance: float) -> int | None:
         """Index of the command nearest to ``target``, or None if none lies within tolerance."""
-        if not self._times:
+        lo, hi = self._lo, self._hi
+        if hi == lo:
             return None
         times = self._times
-        # Measurements mostly answer recent commands: search from the newest end.
-        n = len(times)
-        if target >= times[-1]:
-            best = n - 1
-        elif target <= times[0]:
-            best = 0
+        if target >= times[hi - 1]:
+            best = hi - 1
+        elif target <= times[lo]:
+            best = lo
         else:
-            i = bisect.bisect_left(times, target)  # deque supports indexing; O(log n) probes
+            i = bisect.bisect_left(times, target, lo, hi)
             best = i if abs(times[i] - target) < abs(times[i - 1] - target) else i - 1
         if abs(times[best] - target) > tolerance:
             return None
-        return best
+        return best - lo
 
     def by_seq(self, seq: int) -> Command | None:
         """The command with this sequence number, if still held (newest first)."""
@@ -117,52 +137,57 @@ class CommandHistory:
 
     def find_seq(self, seq: int, depth: int | None = None) -> int | None:
         """Index of the newest command with this seq among the newest ``depth`` (all if None)."""
-        seqs = self._seqs
-        stop = -1 if depth is None else max(-1, len(seqs) - 1 - depth)
-        for i in range(len(seqs) - 1, stop, -1):
+        seqs, lo, hi = self._seqs, self._lo, self._hi
+        stop = lo - 1 if depth is None else max(lo - 1, hi - 1 - depth)
+        for i in range(hi - 1, stop, -1):
             if seqs[i] == seq:
-                return i
+                return i - lo
         return None
 
     def command(self, i: int) -> Command:
         return self._command(i)
 
     def t_of(self, i: int) -> float:
-        return self._times[i]
+        return self._times[self._lo + i]
 
     def is_used(self, i: int) -> bool:
-        return self._used[i]
+        return self._used[self._lo + i] == 1
 
     def set_used(self, i: int) -> None:
-        self._used[i] = True
+        self._used[self._lo + i] = 1
 
     def set_delta_v(self, i: int, delta_v: Any) -> None:
         """Replace the Δv of command i by the one the robot really received (docs/wire.md)."""
-        self._dvs[i] = delta_v
+        j, m = self._lo + i, self._width
+        if len(delta_v) != m:
+            raise ValueError(f"Δv of {len(delta_v)} values in a history of {m}")
+        self._dvs[j * m:j * m + m] = array("d", delta_v)
 
     @property
     def newest_t(self) -> float | None:
-        return self._times[-1] if self._times else None
+        return self._times[-1] if self._hi > self._lo else None
 
     @property
     def newest_seq(self) -> int | None:
-        return self._seqs[-1] if self._seqs else None
+        return self._seqs[-1] if self._hi > self._lo else None
 
     def recent(self, since: float, n_axes: int) -> tuple[np.ndarray, np.ndarray]:
         """(stamps, v_cmd = v_des + Δv applied) of the commands stamped >= since, oldest first."""
-        times = self._times
-        n = len(times)
-        start = bisect.bisect_left(times, since)
-        if start >= n:
+        hi = self._hi
+        start = bisect.bisect_left(self._times, since, self._lo, hi)
+        if start >= hi or self._states is None:
             return np.zeros(0), np.zeros((0, n_axes))
-        ts = np.array(list(islice(times, start, n)), dtype=np.float64)
-        u = np.array([s[:n_axes] for s in islice(self._states, start, n)], dtype=np.float64)
-        u += np.array(list(islice(self._dvs, start, n)), dtype=np.float64)
-        return ts, u
+        m = self._width
+        ts = np.array(self._times[start:hi], dtype=np.float64)
+        dvs = np.array(self._dvs[start * m:hi * m], dtype=np.float64).reshape(hi - start, m)
+        return ts, self._states[start:hi, :n_axes] + dvs
 
     def clear(self) -> None:
-        for column in (self._times, self._seqs, self._states, self._dvs, self._used):
-            column.clear()
+        self._times = array("d")
+        self._seqs = array("q")
+        self._used = bytearray()
+        self._dvs = array("d")
+        self._lo = self._hi = 0
 
     def summary(self) -> dict[str, Any]:
-        return {"held": len(self._times), "capacity": self.capacity, "out_of_order": self.out_of_order}
+        return {"held": len(self), "capacity": self.capacity, "out_of_order": self.out_of_order}

@@ -1,7 +1,11 @@
-"""bench/gil_wait.py and bench/profile_service.py: their outputs' layout (no timings asserted)."""
+"""bench/gil_wait.py, bench/gc_history.py and bench/profile_service.py: their outputs' layout (no
+timings asserted)."""
 from __future__ import annotations
 
-from ffcomp.bench import gil_wait
+import json
+from pathlib import Path
+
+from ffcomp.bench import gc_history, gil_wait
 from ffcomp.bench.profile_service import summarise
 
 RAW = """\
@@ -29,3 +33,14 @@ def test_gil_wait_runs_every_variant_and_the_learning_ones_learn() -> None:
         assert r["late_us_p50"] >= 0 and r["predict_us_p99"] > 0
         assert (r["learned"] > 0) == (name != "idle"), name
         assert (r["writer_cpu_us_per_predict"] is not None) == name.endswith("+rec"), name
+
+
+def test_gc_history_times_both_layouts_and_every_call(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "gc.json"
+    assert gc_history.main(["--robots", "20", "--capacity", "64", "--repeats", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["robots"] == 20 and res["capacity"] == 64
+    assert set(res["full_collection"]) == {"nothing_held_ms", "command_history_ms", "deque_columns_ms"}
+    assert set(res["calls"]) == {"add_us", "match_us", "find_seq_and_command_us", "recent_8s_us"}
+    assert all(v > 0 for v in (*res["full_collection"].values(), *res["calls"].values()))
+    assert "five deque columns" in capsys.readouterr().out

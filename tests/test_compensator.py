@@ -400,18 +400,26 @@ def test_history_matches_the_nearest_command_within_tolerance() -> None:
 
 
 def test_history_holds_nothing_the_cyclic_gc_tracks() -> None:
-    """The server keeps thousands of commands per robot: none of them may lengthen a full GC."""
+    """The server keeps thousands of commands per robot: none of them may lengthen a full GC. A
+    collection walks whatever a tracked container refers to (every element of a deque, even of
+    floats), so no column may refer to its commands as objects."""
     import gc
 
     h = CommandHistory(capacity=100)
-    for seq in range(150):
+    for seq in range(350):  # past two compactions of the dead prefix
         h.add_values(1.0 + 0.01 * seq, seq, np.full(6, 0.1 * seq), (0.1, -0.2, 0.3 * seq))
-    gc.collect()  # untracks the tuples of floats, as any collection does
-    cols = (h._times, h._seqs, h._states, h._dvs)
-    assert len(h) == 100 and not any(gc.is_tracked(x) for col in cols for x in col)
-    cmd = h.by_seq(120)
-    assert cmd is not None and cmd.t == 1.0 + 0.01 * 120 and cmd.delta_v == (0.1, -0.2, 0.3 * 120)
-    assert np.array_equal(cmd.state, np.full(6, 12.0)) and h.match(cmd.t, 0.0, 1e-9).seq == 120
+    columns = [v for v in vars(h).values() if not isinstance(v, (int, float))]
+    assert len(columns) == 5 and all(len(gc.get_referents(c)) <= 1 for c in columns)  # at most its type
+    cmd = h.by_seq(320)
+    assert len(h) == 100 and h.by_seq(249) is None and h.by_seq(250) is not None
+    assert cmd is not None and cmd.t == 1.0 + 0.01 * 320 and cmd.delta_v == (0.1, -0.2, 0.3 * 320)
+    assert np.array_equal(cmd.state, np.full(6, 0.1 * 320)) and h.match(cmd.t, 0.0, 1e-9).seq == 320
+    h.set_delta_v(h.find_seq(320), (1.0, 2.0, 3.0))
+    assert h.by_seq(320).delta_v == (1.0, 2.0, 3.0) and h.by_seq(319).delta_v == (0.1, -0.2, 0.3 * 319)
+    ts, u = h.recent(1.0 + 0.01 * 348 - 1e-9, 3)
+    assert np.array_equal(ts, [1.0 + 0.01 * 348, 1.0 + 0.01 * 349])
+    assert np.array_equal(u, [[0.1 * 348 + 0.1, 0.1 * 348 - 0.2, 0.1 * 348 + 0.3 * 348],
+                              [0.1 * 349 + 0.1, 0.1 * 349 - 0.2, 0.1 * 349 + 0.3 * 349]])
 
 
 def test_history_keeps_time_order_for_late_commands() -> None:

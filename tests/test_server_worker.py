@@ -122,7 +122,7 @@ def test_full_queue_drops_the_oldest_and_counts_it() -> None:
     assert slot.counters.as_dict()["dropped"] == 4
     w.start()
     w.stop()
-    assert list(slot.history._seqs) == [4, 5, 6, 7]  # the newest survived
+    assert [slot.history.command(i).seq for i in range(len(slot.history))] == [4, 5, 6, 7]  # the newest survived
     assert slot.counters.paired == 1
 
 
