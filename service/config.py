@@ -3,7 +3,11 @@
     [server]                       # optional; all keys optional
     queue_size = 10000             # learning work items held (observes + commands); oldest dropped
     publish_interval = 0.05        # s; how stale the model that predict reads may be, at most
+    publish_budget = 1000.0        # model publications per second over all robots (0: no limit); with
+                                   # more robots learning than that allows, each is published less often
     summary_interval = 1.0         # s; period of per-robot model summaries sent to the recorder
+    summary_budget = 200.0         # summary records per second over all robots (0: no limit); a larger
+                                   # fleet gets each robot's summary less often than summary_interval
     max_robots = 1000              # robots held at most; contact from more is refused ("overloaded")
     evict_idle_s = 30.0            # at the cap, a robot that never paired a sample and has been silent
                                    # this long makes room for a new one (the longest silent first)
@@ -58,8 +62,8 @@ INPUT_LIMIT_FACTOR = 1000.0
 no robot reaches it, and 1e154 or more overflows the squared error statistics to inf"""
 
 _CLASS_KEYS = ("preset", "learner", "tau", "tolerance", "history", "params", "settings")
-_SERVER_KEYS = ("queue_size", "publish_interval", "summary_interval", "max_robots", "evict_idle_s",
-                "new_robots_per_s", "new_robots_burst")
+_SERVER_KEYS = ("queue_size", "publish_interval", "publish_budget", "summary_interval", "summary_budget", "max_robots",
+                "evict_idle_s", "new_robots_per_s", "new_robots_burst")
 _TOP_KEYS = ("server", "classes", "robots")
 _ROBOTS_KEYS = ("default", "patterns", "admit")
 ADMIT = ("any", "listed")
@@ -69,7 +73,9 @@ ADMIT = ("any", "listed")
 class ServerSettings:
     queue_size: int = 10_000
     publish_interval: float = 0.05
+    publish_budget: float = 1000.0
     summary_interval: float = 1.0
+    summary_budget: float = 200.0
     max_robots: int = 1000
     evict_idle_s: float = 30.0
     new_robots_per_s: float = 50.0
@@ -284,7 +290,9 @@ def _server(t: dict[str, Any]) -> ServerSettings:
     return ServerSettings(
         queue_size=_integer(t.get("queue_size", d.queue_size), "server.queue_size", minimum=1),
         publish_interval=_number(t.get("publish_interval", d.publish_interval), "server.publish_interval", minimum=0.0),
+        publish_budget=_number(t.get("publish_budget", d.publish_budget), "server.publish_budget", minimum=0.0),
         summary_interval=_number(t.get("summary_interval", d.summary_interval), "server.summary_interval", minimum=0.0),
+        summary_budget=_number(t.get("summary_budget", d.summary_budget), "server.summary_budget", minimum=0.0),
         max_robots=_integer(t.get("max_robots", d.max_robots), "server.max_robots", minimum=1),
         evict_idle_s=_number(t.get("evict_idle_s", d.evict_idle_s), "server.evict_idle_s", minimum=0.0),
         new_robots_per_s=_number(t.get("new_robots_per_s", d.new_robots_per_s), "server.new_robots_per_s", minimum=0.0),

@@ -44,7 +44,7 @@ class PublishedModel:
     """wall time (time.time_ns) when the copy was taken"""
     version: int
     learner_summary: dict[str, Any]
-    """Learner.summary() as of at most SUMMARY_REFRESH ago (model_size itself is exact)"""
+    """Learner.summary() as JSON values, as of at most SUMMARY_REFRESH ago (model_size itself is exact)"""
     fleet_entry: dict[str, Any]
     """this robot's FleetListing entry (never mutated)"""
     fleet_json: bytes
@@ -128,7 +128,8 @@ class RobotSlot:
         # it changes fastest): every 0.5 s for every robot, it took interpreter time in bursts
         # that predict had to wait behind.
         if now - self._summary_time >= SUMMARY_REFRESH or self._model_size < 8 or comp.learner_samples < 2:
-            self._learner_summary = comp.learner.summary()  # kept (never mutated) for summary_message
+            # kept (never mutated) for summary_message, as JSON values: converted once, not per record
+            self._learner_summary = jsonable(comp.learner.summary())
             self._summary_time = now
         self._version += 1
         # Built here, on the learning thread: at 1000 robots a listing that called summary() per
@@ -163,7 +164,7 @@ class RobotSlot:
             "v": 1, "robot": self.robot, "samples": pub.n, "updates": pub.updates,
             "model_size": pub.model_size, "frozen": pub.frozen,
             "compensating": comp.trained, "error_rms": finite_floats(comp.error_rms),
-            "counters": self.counters.as_dict(), "learner_summary": jsonable(pub.learner_summary),
+            "counters": self.counters.as_dict(), "learner_summary": pub.learner_summary,
             **_guard_fields(comp),
         }
 

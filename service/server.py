@@ -95,6 +95,7 @@ class Server:
         self.fleet.on_evict = self._evicted
         srv = fleet.server
         self.worker = LearningWorker(capacity=srv.queue_size, publish_interval=srv.publish_interval,
+                                     publish_budget=srv.publish_budget, summary_budget=srv.summary_budget,
                                      summary_interval=srv.summary_interval, recorder=self.recorder,
                                      slots=self.fleet.slots)
         self.predict_time = Tally()  # wall time in the handler (includes waiting for the GIL / CPU)

@@ -12,7 +12,10 @@ unfreeze, publish) go through a separate small queue that is never dropped and i
 
 After each batch the worker publishes a fresh copy of every robot it changed if its last
 publication is older than ``publish_interval`` (and, when idle, as soon as that interval has
-passed), so predict reads a model at most ``publish_interval`` (+ one batch) old.
+passed), so predict reads a model at most ``publish_interval`` (+ one batch) old, as long as the
+robots learning need no more than ``publish_budget`` publications per second; beyond that the
+robots unpublished longest go first (service/pacing.py). Summary records are spread over the
+summary interval, not written for every robot at once.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from ffcomp.service.hooks import NullRecorder, Recorder
+from ffcomp.service.pacing import PublicationBudget, SummaryRounds
 from ffcomp.service.pairing import Command
 from ffcomp.service.recording.records import LearnedSample
 from ffcomp.service.robot import RobotSlot
@@ -68,9 +72,12 @@ class ControlOp:
 
 class LearningWorker:
     def __init__(self, *, capacity: int, publish_interval: float, summary_interval: float,
-                 recorder: Recorder | None = None, slots: Callable[[], list[RobotSlot]] = list) -> None:
+                 recorder: Recorder | None = None, slots: Callable[[], list[RobotSlot]] = list,
+                 publish_budget: float = 0.0, summary_budget: float = 0.0) -> None:
         self.capacity = capacity
         self.publish_interval = publish_interval
+        self.publications: PublicationBudget[RobotSlot] = PublicationBudget(publish_budget, publish_interval)
+        self.summary_budget = summary_budget
         self.summary_interval = summary_interval
         self.recorder: Recorder = recorder or NullRecorder()
         self._recording = not isinstance(self.recorder, NullRecorder)
@@ -162,19 +169,18 @@ class LearningWorker:
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
-        next_summary = time.monotonic() + self.summary_interval
+        summaries = SummaryRounds(self.summary_interval, self._slots, time.monotonic(), self.summary_budget) \
+            if self._recording and self.summary_interval > 0 else None
         while True:
             stopping = self._stop.is_set()
             while self._control:
                 self._apply(self._control.popleft())
             touched = self._batch()
             now = time.monotonic()
-            for slot in touched:
-                if now - slot.last_publish >= self.publish_interval:
-                    slot.publish()
-            if self._recording and self.summary_interval > 0 and now >= next_summary:
-                next_summary = now + self.summary_interval
-                self._record_summaries()
+            for slot in self.publications.due(touched, now):
+                slot.publish()
+            if summaries is not None:
+                self._record_summaries(summaries.due(now))
             self._report_drops(now)
             if stopping and not self._queue:
                 break
@@ -182,7 +188,7 @@ class LearningWorker:
                 self._wake.clear()
                 if self._queue or self._control or self._stop.is_set():
                     continue
-                timeout = self._idle_timeout(now, next_summary)
+                timeout = self._idle_timeout(now, summaries)
                 self._wake.wait(timeout)
         for slot in self._slots():
             if slot.dirty:
@@ -190,10 +196,10 @@ class LearningWorker:
         while self._control:  # answer late control ops so that no caller waits for nothing
             self._apply(self._control.popleft())
 
-    def _idle_timeout(self, now: float, next_summary: float) -> float:
+    def _idle_timeout(self, now: float, summaries: SummaryRounds[RobotSlot] | None) -> float:
         timeout = 0.5
-        if self._recording and self.summary_interval > 0:
-            timeout = min(timeout, max(0.0, next_summary - now))
+        if summaries is not None:
+            timeout = min(timeout, max(0.0, summaries.next_due() - now))
         for slot in self._slots():
             if slot.dirty:  # publish as soon as its interval has passed
                 due = slot.last_publish + self.publish_interval - now
@@ -306,9 +312,9 @@ class LearningWorker:
         finally:
             c.done.set()
 
-    def _record_summaries(self) -> None:
+    def _record_summaries(self, slots: list[RobotSlot]) -> None:
         now_ns = time.time_ns()
-        for slot in self._slots():
+        for slot in slots:
             try:
                 self.recorder.record("summary", slot.robot, slot.summary_message(), now_ns)
             except Exception:
