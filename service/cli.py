@@ -16,6 +16,9 @@ from ffcomp.service.errors import ConfigError
 log = logging.getLogger("ffcomp.serve")
 
 SWITCH_INTERVAL = 0.0005  # s, sys.setswitchinterval for the server process (default 0.005)
+GC_YOUNG_THRESHOLD = 10_000
+"""net new container objects between two young collections of the server process (Python's
+default: 700); the older generations keep their default ratios"""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,6 +158,10 @@ def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, per
         # SSL load; docs/measurements.md).
         def started() -> None:
             gc.freeze()
+            # Decoded messages die young, but queued learning work lives until the worker takes it:
+            # with the default 700 every young collection catches (and promotes) thousands of queued
+            # items, so a busy server spent its time in collections of the older generations.
+            gc.set_threshold(GC_YOUNG_THRESHOLD, *gc.get_threshold()[1:])
             if args.background_nice:
                 from ffcomp.service.priority import lower_background_threads
 
