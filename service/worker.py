@@ -15,7 +15,7 @@ publication is older than ``publish_interval`` (and, when idle, as soon as that 
 passed), so predict reads a model at most ``publish_interval`` (+ one batch) old, as long as the
 robots learning need no more than ``publish_budget`` publications per second; beyond that the
 robots unpublished longest go first (service/pacing.py). Summary records are spread over the
-summary interval, not written for every robot at once.
+summary interval, at most ``summary_budget`` per second, not written for every robot at once.
 """
 from __future__ import annotations
 
