@@ -63,32 +63,36 @@ class CommandHistory:
 
     def add_values(self, t: float, seq: int, state: np.ndarray, delta_v: Any) -> None:
         """Like add(Command(...)) without the object. ``state`` and ``delta_v``: sequences of
-        floats of the same lengths for every command of the history."""
-        states, m = self._states, self._width
+        floats of the same lengths for every command of the history. A value that does not fit
+        (a length, a seq beyond int64) is a ValueError/OverflowError and changes nothing."""
+        t, dv = float(t), array("d", delta_v)
+        states = self._states
         if states is None:
             states = self._states = np.empty((self._rows, len(state)))
-            m = self._width = len(delta_v)
-        elif len(delta_v) != m:
-            raise ValueError(f"Δv of {len(delta_v)} values in a history of {m}")
+            self._width = len(dv)
+        elif len(state) != states.shape[1] or len(dv) != self._width:
+            raise ValueError(f"a command of {len(state)} state and {len(dv)} Δv values in a history of "
+                             f"{states.shape[1]} and {self._width}")
         if self._hi == self._rows:
             self._compact()
-        times, lo, hi = self._times, self._lo, self._hi
+        times, lo, hi, m = self._times, self._lo, self._hi, self._width
+        states[hi] = state  # into the free row first: a state that is no row of floats fails here
         if hi > lo and t < times[-1]:
             # Rare (reordered network delivery): keep order by inserting in place.
-            self.out_of_order += 1
             i = bisect.bisect_right(times, t, lo, hi)
+            self._seqs.insert(i, seq)  # the first column changed: a seq beyond int64 fails here
+            self.out_of_order += 1
             times.insert(i, t)
-            self._seqs.insert(i, seq)
             self._used.insert(i, 0)
-            self._dvs[i * m:i * m] = array("d", delta_v)
+            self._dvs[i * m:i * m] = dv
+            row = states[hi].copy()
             states[i + 1:hi + 1] = states[i:hi]
+            states[i] = row
         else:
-            i = hi
-            times.append(t)
             self._seqs.append(seq)
+            times.append(t)
             self._used.append(0)
-            self._dvs.extend(delta_v)
-        states[i] = state
+            self._dvs.extend(dv)
         self._hi = hi + 1
         if self._hi - lo > self.capacity:
             self._lo = lo + 1

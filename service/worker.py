@@ -200,13 +200,13 @@ class LearningWorker:
         timeout = 0.5
         if summaries is not None:
             timeout = min(timeout, max(0.0, summaries.next_due() - now))
-        for slot in self._slots():
-            if slot.dirty:  # publish as soon as its interval has passed
-                due = slot.last_publish + self.publish_interval - now
-                if due <= 0:
-                    slot.publish()
-                else:
-                    timeout = min(timeout, due)
+        # every robot that learned went through the budget after its batch: those still
+        # unpublished wait in it, and are published as soon as their interval and the budget allow
+        for slot in self.publications.due((), now):
+            slot.publish()
+        due = self.publications.next_due(now)
+        if due is not None:
+            timeout = min(timeout, max(0.0, due - now))
         return timeout
 
     def _batch(self) -> set[RobotSlot]:

@@ -422,6 +422,25 @@ def test_history_holds_nothing_the_cyclic_gc_tracks() -> None:
                               [0.1 * 349 + 0.1, 0.1 * 349 - 0.2, 0.1 * 349 + 0.3 * 349]])
 
 
+def test_a_command_that_does_not_fit_changes_nothing() -> None:
+    h = CommandHistory(capacity=4)
+    h.add_values(1.0, 1, np.zeros(3), (0.0, 0.0))
+    def held() -> list[tuple]:
+        return [(c.t, c.seq, c.state.tolist(), c.delta_v) for c in (h.command(i) for i in range(len(h)))]
+
+    before = held()
+    for t, seq, state, dv in [(2.0, 2**63, np.zeros(3), (0.0, 0.0)), (0.5, 2**63, np.zeros(3), (0.0, 0.0)),
+                              (2.0, 2, np.zeros(1), (0.0, 0.0)), (2.0, 2, ["x", 1, 2], (0.0, 0.0)),
+                              (0.5, 2, ["x", 1, 2], (0.0, 0.0)), (2.0, 2, np.zeros(3), ("a", 0.0))]:
+        with pytest.raises((ValueError, OverflowError, TypeError)):
+            h.add_values(t, seq, state, dv)
+        assert held() == before and h.out_of_order == 0
+    h.add_values(3.0, 3, np.ones(3), (1.0, 1.0))
+    h.add_values(2.0, 2, np.full(3, 2.0), (2.0, 2.0))  # late: in between
+    assert [(c.t, c.seq, c.state[0], c.delta_v) for c in (h.command(i) for i in range(3))] == [
+        (1.0, 1, 0.0, (0.0, 0.0)), (2.0, 2, 2.0, (2.0, 2.0)), (3.0, 3, 1.0, (1.0, 1.0))]
+
+
 def test_history_keeps_time_order_for_late_commands() -> None:
     h = CommandHistory(capacity=10)
     for seq, t in [(0, 1.0), (1, 1.02), (2, 1.01), (3, 1.03)]:

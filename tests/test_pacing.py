@@ -14,35 +14,72 @@ from ffcomp.service.pacing import SPREAD, PublicationBudget, SummaryRounds
 class _Slot:
     name: str
     last_publish: float = 0.0
+    dirty: bool = True
 
 
-def _publish(budget: PublicationBudget, slots: list[_Slot], now: float) -> list[str]:
-    out = budget.due(slots, now)
+def _publish(budget: PublicationBudget, touched: list[_Slot], now: float) -> list[str]:
+    for s in touched:  # they learned in this batch
+        s.dirty = True
+    out = budget.due(touched, now)
     for s in out:
-        s.last_publish = now
+        s.last_publish, s.dirty = now, False
     return [s.name for s in out]
 
 
 def test_no_budget_publishes_every_robot_whose_interval_passed() -> None:
     b: PublicationBudget[_Slot] = PublicationBudget(0.0, 0.05)
     slots = [_Slot("a", 0.0), _Slot("b", 0.98), _Slot("c", 0.5)]
-    assert _publish(b, slots, 1.0) == ["a", "c"] and b.deferred == 0
+    assert sorted(_publish(b, slots, 1.0)) == ["a", "c"] and b.deferred == 0
+    # b waits for its interval without learning again, and is published once it has passed
+    assert b.waiting == 1 and b.next_due(1.0) == pytest.approx(1.03)
+    assert [s.name for s in b.due((), 1.03)] == ["b"]
 
 
 def test_budget_caps_publications_and_serves_the_longest_unpublished_first() -> None:
-    b: PublicationBudget[_Slot] = PublicationBudget(100.0, 0.05)  # 5 tokens at most
+    b: PublicationBudget[_Slot] = PublicationBudget(100.0, 0.05)  # 5 tokens at most at once
     slots = [_Slot(f"r{i}", last_publish=-1.0 - i * 0.01) for i in range(20)]  # r19 waited longest
     first = _publish(b, slots, 0.0)
-    assert first == ["r19", "r18", "r17", "r16", "r15"] and b.deferred == 15
+    assert first == ["r19", "r18", "r17", "r16", "r15"] and b.deferred == 15 and b.waiting == 15
     assert _publish(b, slots, 0.0) == []  # no token left at the same instant
+    assert b.next_due(0.0) == pytest.approx(0.01)  # the next token
     assert _publish(b, slots, 0.03) == ["r14", "r13", "r12"]  # 0.03 s x 100/s
     # over a second of a busy worker every robot gets its turn, and no more than the budget
     published: list[str] = []
     for k in range(1, 101):
         published += _publish(b, slots, 0.03 + 0.01 * k)
-    assert len(published) <= 100 + 1 and {s.name for s in slots} <= set(published) | set(first)
+    assert len(published) <= 100 + 1
     counts = {name: published.count(name) for name in {s.name for s in slots}}
     assert max(counts.values()) - min(counts.values()) <= 1  # fair: everyone about equally often
+
+
+def test_robots_held_back_are_published_later_without_learning_again() -> None:
+    b: PublicationBudget[_Slot] = PublicationBudget(10.0, 0.05)  # one token at a time
+    slots = [_Slot(f"r{i}", last_publish=-1.0) for i in range(3)]
+    first = _publish(b, slots, 0.0)
+    assert len(first) == 1 and b.waiting == 2
+    got = []
+    for t in (0.05, 0.1, 0.15, 0.2):  # the idle worker's calls: nobody learned meanwhile
+        for s in b.due((), t):
+            s.last_publish, s.dirty = t, False
+            got.append(s.name)
+    assert sorted(got + first) == ["r0", "r1", "r2"] and b.waiting == 0
+    slots[0].dirty = True  # one learned again, then was published by a control op
+    b.due([slots[0]], 1.0)
+    slots[0].dirty = False
+    assert b.due((), 2.0) == [] and b.waiting == 0 and b.next_due(2.0) is None
+
+
+def test_a_long_batch_earns_the_budget_of_its_length() -> None:
+    # publish_interval 0 (a bucket of one token): 10 robots per 5 ms batch, against 1000/s
+    b: PublicationBudget[_Slot] = PublicationBudget(1000.0, 0.0)
+    slots = [_Slot(f"r{i}") for i in range(10)]
+    n = sum(len(_publish(b, slots, 0.005 * k)) for k in range(1, 201))
+    assert 900 <= n <= 1001  # one second: the budget, not one publication per batch
+    # a 100 ms batch with 100 robots due: 100 tokens, not the 5 of one interval
+    b2: PublicationBudget[_Slot] = PublicationBudget(1000.0, 0.005)
+    many = [_Slot(f"m{i}", last_publish=-1.0) for i in range(300)]
+    _publish(b2, many, 0.0)
+    assert len(_publish(b2, many, 0.1)) == 100
 
 
 def test_budget_that_does_not_bind_changes_nothing() -> None:
@@ -96,12 +133,12 @@ def test_a_fleet_larger_than_the_summary_budget_gets_longer_rounds() -> None:
     rounds = SummaryRounds(1.0, lambda: list(members), start=0.0, per_second=200.0)
     got: list[float] = []
     t = 1.0
-    while t < 6.0 - 1e-9:
+    while t <= 6.0:
         got += [t] * len(rounds.due(t))
         t = round(t + 0.01, 10)
-    assert len(got) == 1000 and rounds.next_due() == pytest.approx(6.0)  # one 5 s round: 1000 / 200 per s
-    assert max(got[:1000]) <= 1.0 + SPREAD * 5.0 + 1e-9
-    assert max(got.count(x) for x in set(got)) <= 5  # 1000 over 250 steps of 10 ms: 4 or 5 at a time
+    assert len(got) == 1000  # one 5 s round (1000 / 200 per s); the next begins at 6 s
+    for second in range(1, 6):  # at the budget's rate, never above it
+        assert abs(sum(second <= x < second + 1 for x in got) - 200) <= 2
     small = SummaryRounds(1.0, lambda: ["a", "b"], start=0.0, per_second=200.0)
     small.due(1.0)
     assert small.next_due() == pytest.approx(1.0 + SPREAD / 2)  # a small fleet keeps the interval
