@@ -6,7 +6,7 @@ In one process, without Zenoh: a Server (shipped default fleet, recording off) w
 own code paths are called directly (``_predict`` + ``_remember`` as the predict callback does,
 ``_observe`` as the observe callback does; the learning worker runs as when serving). Pass 1 sends
 ``steps`` predicts and observes per robot (the observe pairs with the command tau earlier);
-pass 2 sends the same messages again (no new robot). Reported: RSS after each pass and the
+pass 2 sends the same motion again, its stamps continuing the sender's clock (no new robot). Reported: RSS after each pass and the
 tracemalloc lines that grew most in each pass (tracemalloc's own bookkeeping inflates RSS: take
 RSS figures from a --no-trace run). What it found, and the bound on what is left (the command
 history: robots x the class's ``history``), is in docs/measurements.md.
@@ -30,20 +30,23 @@ def _rss_mb() -> float:
     return float("nan")
 
 
-def _pass(server: Any, n_robots: int, steps: int) -> None:
+def _pass(server: Any, n_robots: int, steps: int, first: int = 0) -> None:
+    """``steps`` predicts and observes per robot, stamped from step ``first`` on: a later pass
+    continues the sender's clock (stamps that went back would be a clock step, which clears the
+    histories) and repeats the same motion."""
     from ffcomp.schemas import codec
 
     delay = 10  # steps of 10 ms = tau of the ssl_omni preset
     for i in range(n_robots):
         robot = f"r{i:04d}"
         for k in range(steps):
-            t = k * 0.01
-            v = [0.8 * math.sin(t), 0.5 * math.cos(t), 0.3]
-            req = codec.decode_predict_request(codec.encode_predict_request(t, k, v, [0.0, 0.0, 0.0]))
+            t = (first + k) * 0.01
+            v = [0.8 * math.sin(k * 0.01), 0.5 * math.cos(k * 0.01), 0.3]
+            req = codec.decode_predict_request(codec.encode_predict_request(t, first + k, v, [0.0, 0.0, 0.0]))
             slot, state, dv, _ = server._predict(robot, req)
             server._remember(slot, req, state, dv)
             if k >= delay:
-                tm = (k - delay) * 0.01
+                tm = (k - delay) * 0.01  # the motion of the command tau earlier
                 obs = codec.decode_observe(codec.encode_observe(t, [0.9 * math.sin(tm), 0.45 * math.cos(tm), 0.25]))
                 server._observe(robot, obs, None)
         deadline = time.monotonic() + 30.0
@@ -75,8 +78,8 @@ def run(n_robots: int, steps: int, top: int, trace: bool = True) -> dict[str, An
         tracemalloc.start(1)
     try:
         snaps = [tracemalloc.take_snapshot()] if trace else []
-        for name in ("pass1", "pass2"):
-            _pass(server, n_robots, steps)
+        for index, name in enumerate(("pass1", "pass2")):
+            _pass(server, n_robots, steps, first=index * (steps + 100))  # 1 s between the passes
             out[name] = {"rss_mb": round(_rss_mb(), 1), "robots": len(server.fleet), "dropped": server.worker.dropped,
                          "history_held": sum(len(s.history) for s in server.fleet.slots()),
                          "lwpr_store_mb": round(sum(s.working.learner._data.nbytes + s.published.comp.learner._data.nbytes
