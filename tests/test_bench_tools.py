@@ -1,5 +1,5 @@
-"""bench/gil_wait.py, bench/gc_history.py and bench/profile_service.py: their outputs' layout (no
-timings asserted)."""
+"""bench/gil_wait.py, bench/gc_history.py, bench/fleet_memory.py and bench/profile_service.py: their
+outputs' layout (no timings asserted)."""
 from __future__ import annotations
 
 import json
@@ -44,3 +44,11 @@ def test_gc_history_times_both_layouts_and_every_call(tmp_path: Path, capsys) ->
     assert set(res["calls"]) == {"add_us", "match_us", "find_seq_and_command_us", "recent_8s_us"}
     assert all(v > 0 for v in (*res["full_collection"].values(), *res["calls"].values()))
     assert "five deque columns" in capsys.readouterr().out
+
+
+def test_fleet_memory_second_pass_fills_the_histories_further() -> None:
+    from ffcomp.bench import fleet_memory
+
+    res = fleet_memory.run(3, 40, top=0, trace=False)
+    assert res["pass1"]["history_held"] == 3 * 40 and res["pass2"]["history_held"] == 3 * 80
+    assert res["pass2"]["robots"] == 3 and res["pass2"]["dropped"] == 0
