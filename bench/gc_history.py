@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import statistics
 import sys
 import time
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ffcomp.bench.service import write_json
 from ffcomp.service.pairing import CommandHistory
 
 STATE, DELTA_V = 6, 3
@@ -115,10 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print("CommandHistory calls at capacity (median us per call):")
     for k, v in res["calls"].items():
         print(f"  {k:24s} {v:8.2f}")
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(res, f, indent=1)
-            f.write("\n")
+    write_json(args.json, res)
     return 0
 
 

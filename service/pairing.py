@@ -34,10 +34,10 @@ class CommandHistory:
 
     Stored column-wise in containers whose elements Python's cyclic garbage collector does not
     visit: stamps, seqs and Δv in ``array.array`` (Δv flat, ``len(Δv)`` floats per command), the
-    used flags in a ``bytearray``, states as the rows of a numpy array. A full collection walks every element of a tracked container, even of one holding only
-    floats, so with histories held in deques a full collection grew with every command held by
-    any robot, and with many robots its pauses stalled the predicts waiting behind it
-    (``bench/gc_history.py`` measures both).
+    used flags in a ``bytearray``, states as the rows of a numpy array. A full collection walks
+    every element of a tracked container, even of one holding only floats, so with histories held
+    in deques a full collection grew with every command held by any robot, and with many robots
+    its pauses stalled the predicts waiting behind it (``bench/gc_history.py`` measures both).
     ``match``/``by_seq`` build the Command they return (its state a copy of the stored row, its Δv
     a tuple of floats).
 
@@ -162,10 +162,10 @@ class CommandHistory:
 
     def set_delta_v(self, i: int, delta_v: Any) -> None:
         """Replace the Δv of command i by the one the robot really received (docs/wire.md)."""
-        j, m = self._lo + i, self._width
-        if len(delta_v) != m:
-            raise ValueError(f"Δv of {len(delta_v)} values in a history of {m}")
-        self._dvs[j * m:j * m + m] = array("d", delta_v)
+        j, m, dv = self._lo + i, self._width, array("d", delta_v)
+        if len(dv) != m:
+            raise ValueError(f"Δv of {len(dv)} values in a history of {m}")
+        self._dvs[j * m:j * m + m] = dv
 
     @property
     def newest_t(self) -> float | None:

@@ -75,7 +75,6 @@ class LearningWorker:
                  recorder: Recorder | None = None, slots: Callable[[], list[RobotSlot]] = list,
                  publish_budget: float = 0.0, summary_budget: float = 0.0) -> None:
         self.capacity = capacity
-        self.publish_interval = publish_interval
         self.publications: PublicationBudget[RobotSlot] = PublicationBudget(publish_budget, publish_interval)
         self.summary_budget = summary_budget
         self.summary_interval = summary_interval
