@@ -3,7 +3,13 @@
 State      s(t) = [v_des(t), a_des(t), extra(t)]              (a_des only if ``use_acc``)
 Prediction v_cmd(t) = v_des(t) + Δv,  Δv = π(s(t))            (zero before learning)
 Error      ε = v_meas(t+τ) − v_des(t)
-Label      Δv⁺ = Δv_applied(t) − k ⊙ clip(ε, ±error_clip),  clipped to ±output_bounds
+Label      Δv⁺ = Δv_credited(t) − k ⊙ clip(ε, ±error_clip),  clipped to ±output_bounds
+
+Δv_credited is the Δv applied, low-passed by a first-order filter of ``label_filter`` command
+periods (1: the Δv applied itself). Learning from the label is an iteration on Δv through the
+robot's response; unfiltered, it stops contracting once the measurement's timing is off by half a
+period (a robot's lag, a velocity that is the mean over its period), and the parts of Δv the robot
+cannot follow (a figure-eight, where Δv turns fast) wind up. docs/learning.md gives the analysis.
 
 The learner sees normalised data: x̃ = s ⊘ input_bounds and ỹ = Δv ⊘ output_bounds (as the
 original ROS code does for every learner), so learner hyper-parameters are dimensionless.
@@ -41,7 +47,8 @@ from ffcomp.service.learners.rls import MAX_ABS as RLS_MAX_ABS
 _ERR_WINDOW = 100  # samples in the running error statistic reported by summary()
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
-SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0, "guard_recent_z": 0.0}
+SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0, "guard_recent_z": 0.0,
+                                       "label_filter": 1.0}
 """settings added after state format 2, with the values that behave as the code did without them"""
 
 
@@ -88,6 +95,11 @@ class CompensatorSettings:
     residual_lam: float = 0.0
     """forgetting factor λ of the fast linear residual stacked on the learner (memory ≈ 1/(1 − λ)
     samples); 0 = no residual"""
+    label_filter: float = 1.0
+    """time constant (command periods, one learned sample each) of the first-order filter through
+    which the label and the guard credit the robot with the Δv applied; 1 = unfiltered. 1.5 keeps
+    learning contracting for timing errors up to one period whatever the robot's lag
+    (docs/learning.md)"""
 
     @classmethod
     def from_recorded(cls, d: dict[str, Any]) -> "CompensatorSettings":
@@ -130,7 +142,8 @@ class CompensatorSettings:
         check_positive_array("input_bounds", self.input_bounds, (self.n_in,))
         check_positive_array("output_bounds", self.output_bounds, (self.n_axes,))
         check_positive_array("error_clip", self.error_clip, (self.n_axes,))
-        for name in ("guard_window", "guard_z", "guard_response", "guard_change_z", "guard_recent_z", "residual_lam"):
+        for name in ("guard_window", "guard_z", "guard_response", "guard_change_z", "guard_recent_z", "residual_lam",
+                     "label_filter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a finite number, got {v!r}")
@@ -144,6 +157,8 @@ class CompensatorSettings:
                               f"{self.guard_recent_z!r}")
         if not 0.0 <= self.residual_lam < 1.0:
             raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
+        if self.label_filter < 1.0:
+            raise ConfigError(f"label_filter must be >= 1 command period (1: unfiltered), got {self.label_filter!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
         if (k >= 2).any():  # the error contracts by |1 − k·G| per pass: k = 2 never converges (G = 1)
             raise ConfigError(f"k must be in (0, 2) per axis (the label iteration diverges beyond), got {self.k!r}")
@@ -222,6 +237,8 @@ class Compensator:
         self._k = check_positive_array("k", s.k, (s.n_axes,))
         self._zeros = np.zeros(s.n_axes)
         self._stats = _Stats.fresh(s.n_axes)
+        self._dv_filtered = np.zeros(s.n_axes)
+        """the label filter's output after the last sample (stays zero with label_filter = 1)"""
         self.guard = (HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_response, s.guard_change_z,
                                 recent_z=s.guard_recent_z) if s.guard else None)
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
@@ -239,6 +256,7 @@ class Compensator:
         out.residual = self.residual.copy() if self.residual is not None else None
         out.guard = self.guard.copy() if self.guard is not None else None
         out._stats = self._stats.copy()
+        out._dv_filtered = self._dv_filtered.copy()
         if self._steps is not None:
             out._steps = self._steps.copy()
         return out
@@ -318,7 +336,8 @@ class Compensator:
 
     # ------------------------------------------------------------------ learn
     def label(self, delta_v_applied: np.ndarray, v_des: np.ndarray, v_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Δv⁺, ε) for one executed command. Pure."""
+        """(Δv⁺, ε) for one executed command, ``delta_v_applied`` being the Δv credited (the label
+        filter's output). Pure."""
         err = v_meas - v_des
         lab = delta_v_applied - self._k * np.clip(err, -self._err_clip, self._err_clip)
         np.clip(lab, -self._out_bounds, self._out_bounds, out=lab)
@@ -346,7 +365,9 @@ class Compensator:
         st = _checked(state, s.n_in, "state")
         dva = _checked(delta_v_applied, s.n_axes, "delta_v_applied")
         vm = _checked(v_meas, s.n_axes, "v_meas")
-        lab, err = self.label(dva, st[: s.n_axes], vm)
+        # the Δv credited: kept only once the sample is taken, so that a refused one changes nothing
+        dvc = self._dv_filtered + (dva - self._dv_filtered) / s.label_filter if s.label_filter > 1.0 else dva
+        lab, err = self.label(dvc, st[: s.n_axes], vm)
         x = st / self._in_bounds
         y = lab / self._out_bounds
         learning = not self.frozen
@@ -374,6 +395,8 @@ class Compensator:
             self._stats.n_learned += 1
         else:
             self._stats.n_frozen_skipped += 1
+        if s.label_filter > 1.0:
+            self._dv_filtered = dvc
         self._track_error(err, lab)
         if guarding and np.isfinite(p).all():
             self._stats.prediction_clipped += np.abs(p) > 1.0
@@ -381,8 +404,8 @@ class Compensator:
             # the error without compensation in a unit-gain loop, from the clipped error the label
             # uses: bounded by (error_clip + output bound) / output bound, so one wild measurement
             # cannot overflow the guard's sums
-            e0 = (np.clip(err, -self._err_clip, self._err_clip) - dva) / self._out_bounds
-            self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving), dva / self._out_bounds)
+            e0 = (np.clip(err, -self._err_clip, self._err_clip) - dvc) / self._out_bounds
+            self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving), dvc / self._out_bounds)
         return LearnResult(lab, err, learning, restored)
 
     def _restore_good(self) -> None:
@@ -441,6 +464,7 @@ class Compensator:
         if self.guard is not None:
             self.guard.reset()
         self._stats = _Stats.fresh(self.settings.n_axes)
+        self._dv_filtered = np.zeros(self.settings.n_axes)
 
     def clip_counts(self) -> dict[str, list[int] | None]:
         st = self._stats
@@ -478,6 +502,7 @@ class Compensator:
             "guard": self.guard.get_state() if self.guard is not None else None,
             "clips": {k: getattr(st, k).tolist() for k in ("error_clipped", "label_clipped", "prediction_clipped")},
             "restored": st.n_restored,
+            "dv_filtered": self._dv_filtered.tolist(),
             "good": None if self._good is None else {
                 "learner": self._good[0].get_state(),
                 "residual": self._good[1].get_state() if self._good[1] is not None else None},
@@ -529,6 +554,7 @@ class Compensator:
                     if comp.frozen:
                         comp.guard.settle()  # as freeze() left it
                 stats.n_restored = int(state.get("restored", 0))
+                comp._dv_filtered = _restored_vector(state.get("dv_filtered"), comp.settings.n_axes, "dv_filtered")
                 good = state.get("good")
                 if good is not None:
                     comp._good = (from_state(good["learner"]),
@@ -537,6 +563,19 @@ class Compensator:
         except (KeyError, TypeError, AttributeError, ValueError) as exc:
             raise StateError(f"cannot restore compensator state: {exc}") from exc
         return comp
+
+
+def _restored_vector(v: Any, n: int, what: str) -> np.ndarray:
+    """n finite floats from a saved state; zeros for a state from before the field existed."""
+    if v is None:
+        return np.zeros(n)
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (n,) or not np.isfinite(a).all():
+        raise StateError(f"compensator {what} must be {n} finite numbers, got {v!r:.80}")
+    return a
 
 
 def _checked(v: Any, n: int, what: str) -> np.ndarray:
@@ -567,6 +606,7 @@ class _CompiledSteps:
             cp[ck.CP_BETA], cp[ck.CP_Z], cp[ck.CP_CORRELATION] = g.beta, g.z, g.correlation
             cp[ck.CP_RESPONSE], cp[ck.CP_CHANGE_Z], cp[ck.CP_BETA_RECENT] = g.response, g.change_z, g.beta_recent
             cp[ck.CP_RECENT_Z] = g.recent_z
+        cp[ck.CP_LABEL_FILTER] = s.label_filter
         cp[o_ib:o_ob] = comp._in_bounds
         cp[o_ob:o_ec] = comp._out_bounds
         cp[o_ec:o_k] = comp._err_clip
@@ -622,7 +662,7 @@ class _CompiledSteps:
         try:
             status = ck.learn_step(state, dva, vm, lrn._data, lrn._ist, lrn._fp, lrn._ws, *res, self.cp, a,
                                    st.err_ms, st.error_clipped, st.label_clipped, st.prediction_clipped, *gs,
-                                   lab, err, out_r)
+                                   comp._dv_filtered, lab, err, out_r)
         except TypeError:  # e.g. a 2-D array: the Python path names the problem
             return None
         if status == ck.NONFINITE or status == ck.REFUSED:

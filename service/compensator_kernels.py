@@ -3,7 +3,7 @@
 :func:`predict_step` is ``Compensator.predict_lists`` for an LWPR learner (with or without the RLS
 residual): normalisation, the learner, the residual, the finiteness test, the output bounds, the
 guard's gain and v_des + Δv. :func:`learn_step` is the common case of ``Compensator.learn``: the
-label, the prequential prediction, the learner's and the residual's updates, the running error
+label filter, the label, the prequential prediction, the learner's and the residual's updates, the running error
 statistics and the guard's update, with the GIL released throughout.
 
 Both repeat the numpy / Python operations of the Python path element by element, in the same
@@ -24,8 +24,8 @@ from ffcomp.service.learners import rls as R
 
 # cp: the compensator's constants for one call (built when its model last changed)
 (CP_N_AXES, CP_ZERO_RULE, CP_GUARD, CP_RESIDUAL, CP_BETA, CP_Z, CP_CORRELATION, CP_RESPONSE, CP_CHANGE_Z,
- CP_BETA_RECENT, CP_RECENT_Z) = range(11)
-CP_SCALARS = 11
+ CP_BETA_RECENT, CP_RECENT_Z, CP_LABEL_FILTER) = range(12)
+CP_SCALARS = 12
 _ERR_STAT_MAX = 1e150
 
 
@@ -193,6 +193,7 @@ _LEARN_SIG = types.int64(
     _VEC, _IVEC, _IVEC, _IVEC,  # err_ms, error_clipped, label_clipped, prediction_clipped
     _VEC, _VEC, _VEC, _VEC, _VEC,  # guard: s_ee, s_ep, s_pp, weight, gain
     _MAT, _MAT, _IVEC,  # guard: realised, recent, changes
+    _VEC,  # the label filter's output after the last sample
     _VEC, _VEC, _VEC,  # out: label, error, the residual status (out_r[0])
 )
 
@@ -200,7 +201,7 @@ _LEARN_SIG = types.int64(
 @njit(_LEARN_SIG, cache=True, nogil=True)
 def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp, a,
                err_ms, error_clipped, label_clipped, prediction_clipped,
-               s_ee, s_ep, s_pp, weight, gain, realised, recent, changes, lab, err, out_r):
+               s_ee, s_ep, s_pp, weight, gain, realised, recent, changes, dvf, lab, err, out_r):
     """Compensator.learn for a learning (not frozen) compensator whose prediction is finite.
     Returns DONE; NONFINITE or REFUSED with nothing changed; RESIDUAL_REFUSED after the learner
     learned (as the Python path). After DONE the caller counts the sample (n_learned, the
@@ -210,7 +211,7 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
     n_in = st.shape[0]
     o_ib, o_ob, o_ec, o_k, size = _cp_offsets(n_in, n)
     if (cp.shape[0] != size or dva.shape[0] != n or vm.shape[0] != n or lab.shape[0] != n
-            or err.shape[0] != n or n_in < n):
+            or err.shape[0] != n or dvf.shape[0] != n or n_in < n):
         return REFUSED
     for i in range(n_in):
         if not math.isfinite(st[i]):
@@ -219,21 +220,24 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
         if not (math.isfinite(dva[i]) and math.isfinite(vm[i])):
             return REFUSED
     residual = cp[CP_RESIDUAL] != 0.0
-    # label (Compensator.label): array-bound clips
-    for i in range(n):
-        e = vm[i] - st[i]
-        err[i] = e
-        ec = cp[o_ec + i]
-        ce = _np_min(_np_max(e, -ec), ec)
-        lb = dva[i] - cp[o_k + i] * ce
-        ob = cp[o_ob + i]
-        lab[i] = _np_min(_np_max(lb, -ob), ob)
-    buf = np.empty(n_in + 4 * n)
+    filt = cp[CP_LABEL_FILTER]
+    buf = np.empty(n_in + 5 * n)
     x = buf[:n_in]
     y = buf[n_in:n_in + n]
     slow = buf[n_in + n:n_in + 2 * n]
     p = buf[n_in + 2 * n:n_in + 3 * n]
-    target = buf[n_in + 3 * n:]
+    target = buf[n_in + 3 * n:n_in + 4 * n]
+    dvc = buf[n_in + 4 * n:]
+    # the Δv credited (the label filter), then the label (Compensator.label): array-bound clips
+    for i in range(n):
+        dvc[i] = dvf[i] + (dva[i] - dvf[i]) / filt if filt > 1.0 else dva[i]
+        e = vm[i] - st[i]
+        err[i] = e
+        ec = cp[o_ec + i]
+        ce = _np_min(_np_max(e, -ec), ec)
+        lb = dvc[i] - cp[o_k + i] * ce
+        ob = cp[o_ob + i]
+        lab[i] = _np_min(_np_max(lb, -ob), ob)
     for i in range(n_in):
         x[i] = st[i] / cp[o_ib + i]
     for i in range(n):
@@ -259,6 +263,9 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
         if status < 0:
             return RESIDUAL_REFUSED
         out_r[0] = status
+    if filt > 1.0:  # the sample is taken: keep the filter's output
+        for i in range(n):
+            dvf[i] = dvc[i]
     # running error statistics (Compensator._track_error)
     for i in range(n):
         e = _clip_scalar_bounds(err[i], -_ERR_STAT_MAX, _ERR_STAT_MAX)
@@ -283,10 +290,10 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
                 prediction_clipped[i] += 1
             ec = cp[o_ec + i]
             ob = cp[o_ob + i]
-            e0 = (_np_min(_np_max(err[i], -ec), ec) - dva[i]) / ob
+            e0 = (_np_min(_np_max(err[i], -ec), ec) - dvc[i]) / ob
             pc = _clip_scalar_bounds(p[i], -1.0, 1.0)
             if response > 1.0:  # HarmGuard.observe: the robot realises Δv through a first-order lag
-                dvn = dva[i] / ob
+                dvn = dvc[i] / ob
                 rate = on / response
                 realised[0, i] += rate * (dvn - realised[0, i])
                 realised[1, i] += rate * (pc - realised[1, i])

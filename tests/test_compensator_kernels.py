@@ -30,6 +30,9 @@ VARIANTS = {
     "guard_only_no_zero_rule": {"residual_lam": 0.0, "zero_if_v_des_zero": False, "k": [0.5, 1.0, 1.5]},
     # the guard's lagged response and a change test sensitive enough to fire on this stream
     "guard_lagged_and_changing": {"guard_response": 4.0, "guard_change_z": 1.0, "guard_window": 400.0},
+    # the label filter, alone and with the guard's own lag on top
+    "label_filtered": {"label_filter": 1.5},
+    "label_filtered_guard_lagged": {"label_filter": 2.5, "guard_response": 3.0},
 }
 
 
@@ -102,6 +105,8 @@ def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
     assert compiled.trained and compiled.learner.model_size > 3
     if variant == "guard_lagged_and_changing":
         assert compiled.guard.changes.sum() > 0  # the change test fired (and agreed)
+    if "label_filter" in VARIANTS[variant]:  # the filter ran on both paths (and agreed)
+        assert np.abs(compiled._dv_filtered).sum() > 0 and bits(compiled._dv_filtered) == bits(python._dv_filtered)
     assert state_bytes(compiled) == state_bytes(python)
     assert compiled.summary() == python.summary()
 

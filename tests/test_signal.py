@@ -176,10 +176,11 @@ def test_experiment_signal_quick(tmp_path: Path) -> None:
 def test_the_delay_estimate_on_the_ssl_simulator(true_delay: float) -> None:
     """The SSL robot drives circles (its commands rotate, its unequal wheels couple x and y, ω is
     differentiated from a noisy heading and steered on it), τ configured 100 ms, "auto": after
-    five laps the estimate is the link's delay and pairing uses it (a per-axis fit read 150-180
-    ms for 130 and 110 ms for 70 here). Five, not three: while the model learns fastest (the
-    second lap) the commands change with what it learns, and at 70 ms the estimate sat one
-    period long for a few windows before it came back."""
+    six laps the estimate is the link's delay and pairing uses it (a per-axis fit read 150-180
+    ms for 130 and 110 ms for 70 here). Six, not three: while the model learns fastest (the
+    second lap) the commands change with what it learns, and at 70 ms the estimate sits one
+    period long for a few windows before it comes back (after lap 5 with the label unfiltered,
+    after lap 6 with the presets' label filter)."""
     from ffcomp.sim.experiments import signal
     from ffcomp.sim.experiments.common import drive
     from ffcomp.sim.metrics import omni_metrics
@@ -190,7 +191,7 @@ def test_the_delay_estimate_on_the_ssl_simulator(true_delay: float) -> None:
     link = SSLLink(cmd_delay=true_delay - signal.MEAS_DELAY, meas_delay=signal.MEAS_DELAY)
     be = signal.SignalBackend(seed=signal.seed_for(0, 10, 1), tau_auto=True)
     run = ssl_run("lwpr", circle(laps=1.0), TRACKING_DISTURBANCE, signal.seed_for(0, 0), backend=be, link=link)
-    drive(run, [True] * 5, omni_metrics, None)
+    drive(run, [True] * 6, omni_metrics, None)
     delay = be.made[0].pairer.delay
     assert abs(delay.state.estimate - true_delay) <= 0.005, delay.state
     assert abs(delay.tau - true_delay) <= 1e-6, delay.tau
