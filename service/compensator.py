@@ -5,11 +5,12 @@ Prediction v_cmd(t) = v_des(t) + Δv,  Δv = π(s(t))            (zero before le
 Error      ε = v_meas(t+τ) − v_des(t)
 Label      Δv⁺ = Δv_credited(t) − k ⊙ clip(ε, ±error_clip),  clipped to ±output_bounds
 
-Δv_credited is the Δv applied, low-passed by a first-order filter of ``label_filter`` command
-periods (1: the Δv applied itself). Learning from the label is an iteration on Δv through the
-robot's response; unfiltered, it stops contracting once the measurement's timing is off by half a
-period (a robot's lag, a velocity that is the mean over its period), and the parts of Δv the robot
-cannot follow (a figure-eight, where Δv turns fast) wind up. docs/learning.md gives the analysis.
+Δv_credited is the Δv applied through a first-order filter: each sample moves it 1/R of the way
+to the Δv applied, R = ``label_filter`` (1: the Δv applied itself). Learning from the label is an
+iteration on Δv through the robot's response; unfiltered, it stops contracting once the
+measurement's timing is off by half a period (pairing to the nearest command, a velocity that is
+the mean over its period), and the parts of Δv the robot cannot follow (a figure-eight, where Δv
+turns fast) wind up. docs/learning.md gives the analysis.
 
 The learner sees normalised data: x̃ = s ⊘ input_bounds and ỹ = Δv ⊘ output_bounds (as the
 original ROS code does for every learner), so learner hyper-parameters are dimensionless.
@@ -83,7 +84,8 @@ class CompensatorSettings:
     guard_response: float = 1.0
     """samples: the robot's response time to a Δv as the guard models it (a first-order lag), so a Δv
     that changes faster than the robot follows is credited only with what the robot realised of
-    it; 1 = the robot follows at once (the unit-gain loop)"""
+    it; 1 = the robot follows at once (the unit-gain loop). It acts on the Δv the label filter
+    credits, so with label_filter > 1 the two lags add up"""
     guard_change_z: float = 3.0
     """the guard drops its older evidence on an axis when the recent window's estimate differs from
     the whole window's by this many standard errors (the robot changed, e.g. a wheel was repaired);
@@ -96,10 +98,11 @@ class CompensatorSettings:
     """forgetting factor λ of the fast linear residual stacked on the learner (memory ≈ 1/(1 − λ)
     samples); 0 = no residual"""
     label_filter: float = 1.0
-    """time constant (command periods, one learned sample each) of the first-order filter through
-    which the label and the guard credit the robot with the Δv applied; 1 = unfiltered. 1.5 keeps
-    learning contracting for timing errors up to one period whatever the robot's lag
-    (docs/learning.md)"""
+    """R ≥ 1: the label and the guard credit the robot with the Δv applied through a first-order
+    filter, each sample given to learn (frozen ones too) moving the credited Δv 1/R of the way to
+    the Δv applied; 1 = unfiltered, the original controller's label (the default here, for a
+    plant that follows at once). The presets use 1.5, which keeps learning contracting for
+    timing errors up to one period on robots whose lag is 1 to 10 periods (docs/learning.md)"""
 
     @classmethod
     def from_recorded(cls, d: dict[str, Any]) -> "CompensatorSettings":
@@ -335,11 +338,10 @@ class Compensator:
         return dv, [v + d for v, d in zip(v_des, dv)], True
 
     # ------------------------------------------------------------------ learn
-    def label(self, delta_v_applied: np.ndarray, v_des: np.ndarray, v_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Δv⁺, ε) for one executed command, ``delta_v_applied`` being the Δv credited (the label
-        filter's output). Pure."""
+    def label(self, delta_v_credited: np.ndarray, v_des: np.ndarray, v_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Δv⁺, ε) for one executed command, given the Δv credited (the label filter's output). Pure."""
         err = v_meas - v_des
-        lab = delta_v_applied - self._k * np.clip(err, -self._err_clip, self._err_clip)
+        lab = delta_v_credited - self._k * np.clip(err, -self._err_clip, self._err_clip)
         np.clip(lab, -self._out_bounds, self._out_bounds, out=lab)
         return lab, err
 
@@ -570,7 +572,7 @@ def _restored_vector(v: Any, n: int, what: str) -> np.ndarray:
     if v is None:
         return np.zeros(n)
     try:
-        a = np.asarray(v, dtype=np.float64)
+        a = np.array(v, dtype=np.float64)  # a copy: the compiled learn step writes into it
     except (TypeError, ValueError):
         a = None
     if a is None or a.shape != (n,) or not np.isfinite(a).all():

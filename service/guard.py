@@ -5,7 +5,8 @@ For every learned sample the compensator knows, per axis (normalised by the outp
 * ``p``  — what the model predicts for the sample's state now, before learning it (prequential:
   the model is scored on data it has not seen);
 * ``e0`` — the error the robot would have had without compensation. In a unit-gain loop a Δv
-  added to the command moves the measured velocity by Δv, so e0 = ε − Δv_applied.
+  added to the command moves the measured velocity by Δv, so e0 = ε − Δv (the Δv the compensator
+  credits the robot with: the Δv applied, through its label filter).
 
 Applying g·p would then have left the error e0 + g·p. Over an exponentially weighted window the
 mean square of that is S_ee + 2g·S_ep + g²·S_pp, least at g* = −S_ep / S_pp, and below the
@@ -99,11 +100,11 @@ class HarmGuard:
         """the same gains as Python floats, for the predict hot path"""
 
     def observe(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray, dva: np.ndarray | None = None) -> None:
-        """One sample: counterfactual error e0 = ε − Δv_applied, prediction p, the applied Δv (all
-        normalised), and on which axes the sample counts (an axis whose Δv would have been forced to
-        zero tells nothing). With a response time, the robot is taken to realise a Δv through a
-        first-order lag: e0 = ε − lag(Δv_applied), and the model is scored by lag(p), what applying
-        it would have changed."""
+        """One sample: counterfactual error e0 = ε − Δv, prediction p, the Δv credited to the robot
+        (all normalised), and on which axes the sample counts (an axis whose Δv would have been
+        forced to zero tells nothing). With a response time, the robot is taken to realise a Δv
+        through a first-order lag: e0 = ε − lag(Δv), and the model is scored by lag(p), what
+        applying it would have changed."""
         on = active.astype(np.float64)
         if self.response > 1.0:
             dva = np.zeros_like(e0) if dva is None else dva

@@ -20,7 +20,7 @@ from ffcomp.service.learners._lwpr_kernels import field_slices
 SSL_LIKE: dict[str, Any] = {
     "n_axes": 3, "use_acc": True, "input_bounds": [2.0, 2.0, 10.0, 3.0, 3.0, 50.0],
     "output_bounds": [1.0, 1.0, 5.0], "error_clip": [1.0, 1.0, 5.0], "k": 1.0, "min_samples": 40,
-    "guard": True, "guard_window": 60.0, "guard_z": 2.0, "residual_lam": 0.995,
+    "guard": True, "guard_window": 60.0, "guard_z": 2.0, "residual_lam": 0.995, "label_filter": 1.5,
 }
 LWPR_PARAMS = {"init_D": 50.0, "w_gen": 0.1, "init_alpha": 250.0, "meta": True, "final_lambda": 0.9999}
 
@@ -30,8 +30,8 @@ VARIANTS = {
     "guard_only_no_zero_rule": {"residual_lam": 0.0, "zero_if_v_des_zero": False, "k": [0.5, 1.0, 1.5]},
     # the guard's lagged response and a change test sensitive enough to fire on this stream
     "guard_lagged_and_changing": {"guard_response": 4.0, "guard_change_z": 1.0, "guard_window": 400.0},
-    # the label filter, alone and with the guard's own lag on top
-    "label_filtered": {"label_filter": 1.5},
+    # the label unfiltered (the presets filter it), and a stronger filter with the guard's own lag on top
+    "label_unfiltered": {"label_filter": 1.0},
     "label_filtered_guard_lagged": {"label_filter": 2.5, "guard_response": 3.0},
 }
 
@@ -105,8 +105,10 @@ def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
     assert compiled.trained and compiled.learner.model_size > 3
     if variant == "guard_lagged_and_changing":
         assert compiled.guard.changes.sum() > 0  # the change test fired (and agreed)
-    if "label_filter" in VARIANTS[variant]:  # the filter ran on both paths (and agreed)
+    if compiled.settings.label_filter > 1.0:  # the filter ran on both paths (and agreed)
         assert np.abs(compiled._dv_filtered).sum() > 0 and bits(compiled._dv_filtered) == bits(python._dv_filtered)
+    else:
+        assert not compiled._dv_filtered.any() and not python._dv_filtered.any()
     assert state_bytes(compiled) == state_bytes(python)
     assert compiled.summary() == python.summary()
 
@@ -133,8 +135,9 @@ def test_a_copy_and_a_restored_compensator_keep_their_compiled_steps() -> None:
     assert state_bytes(copied) == state_bytes(restored) == state_bytes(python)
 
 
-def test_a_model_gone_non_finite_is_restored_on_either_path() -> None:
-    compiled, python = pair()
+@pytest.mark.parametrize("label_filter", [1.0, 1.5])
+def test_a_model_gone_non_finite_is_restored_on_either_path(label_filter: float) -> None:
+    compiled, python = pair(label_filter=label_filter)
     data = stream(620, seed=5)
     learn_all((compiled, python), data[:550])
     beta0 = field_slices(6)["beta0"][0]
@@ -147,8 +150,10 @@ def test_a_model_gone_non_finite_is_restored_on_either_path() -> None:
     assert state_bytes(compiled) == state_bytes(python)
 
 
-def test_bad_input_takes_the_python_path_and_is_refused_alike() -> None:
-    compiled, _ = pair()
+@pytest.mark.parametrize("label_filter", [1.0, 1.5])
+def test_bad_input_takes_the_python_path_and_is_refused_alike(label_filter: float) -> None:
+    compiled, _ = pair(label_filter=label_filter)
+    learn_all((compiled,), stream(50, seed=3))  # the filter holds something to lose
     before = state_bytes(compiled)
     for state, dv, vm in ((np.full(6, np.nan), np.zeros(3), np.zeros(3)), (np.zeros(5), np.zeros(3), np.zeros(3)),
                           (np.zeros(6), np.zeros(3), np.array([np.inf, 0.0, 0.0]))):

@@ -10,7 +10,7 @@ import pytest
 
 from ffcomp.service.compensator import Compensator, CompensatorSettings
 from ffcomp.service.config import preset_class
-from ffcomp.service.errors import ConfigError, InputError
+from ffcomp.service.errors import ConfigError, InputError, StateError
 from ffcomp.service.learners import make
 from ffcomp.sim import schedules
 from ffcomp.sim.experiments.common import drive
@@ -52,6 +52,21 @@ def test_a_refused_sample_leaves_the_filter_as_it_was() -> None:
     assert comp._dv_filtered.tolist() == before.tolist() == [0.2]
 
 
+def test_a_sample_the_residual_refuses_leaves_the_filter_as_it_was_on_the_compiled_path() -> None:
+    """LWPR with the RLS residual learns in one compiled call; a state too large for the residual
+    is refused there after LWPR took it (as on the Python path), and the filter keeps its value."""
+    comp = preset_class("ssl_omni", "lwpr").make_compensator()
+    assert comp._steps is not None and comp.settings.label_filter == 1.5
+    for i in range(40):
+        v = np.array([np.sin(0.05 * i), np.cos(0.05 * i), 0.2])
+        comp.learn(np.r_[v, 0.0, 0.0, 0.0], np.array([0.1, -0.1, 0.05]), 0.9 * v)
+    before = comp._dv_filtered.copy()
+    assert before.any()
+    with pytest.raises(InputError, match="residual"):
+        comp.learn(np.array([1e150, 0.0, 0.0, 0.0, 0.0, 0.0]), np.array([0.5, 0.5, 0.5]), np.zeros(3))
+    assert comp._dv_filtered.tolist() == before.tolist()
+
+
 def test_the_filter_state_round_trips_and_old_states_restore_unfiltered() -> None:
     comp = _rls_comp(1.5)
     for dv in (0.2, 0.4, 0.1):
@@ -65,7 +80,7 @@ def test_the_filter_state_round_trips_and_old_states_restore_unfiltered() -> Non
     old = Compensator.from_state(state)
     assert old.settings.label_filter == 1.0 and old._dv_filtered.tolist() == [0.0]
     state["dv_filtered"] = ["x"]
-    with pytest.raises(Exception, match="dv_filtered"):
+    with pytest.raises(StateError, match="dv_filtered"):
         Compensator.from_state(state)
     with pytest.raises(ConfigError, match="label_filter"):
         CompensatorSettings(label_filter=0.5)
