@@ -161,7 +161,7 @@ class CompensatorSettings:
         if not 0.0 <= self.residual_lam < 1.0:
             raise ConfigError(f"residual_lam must be in [0, 1) (0: no residual), got {self.residual_lam!r}")
         if self.label_filter < 1.0:
-            raise ConfigError(f"label_filter must be >= 1 command period (1: unfiltered), got {self.label_filter!r}")
+            raise ConfigError(f"label_filter must be >= 1 (1: unfiltered), got {self.label_filter!r}")
         k = check_positive_array("k", self.k, (self.n_axes,))
         if (k >= 2).any():  # the error contracts by |1 − k·G| per pass: k = 2 never converges (G = 1)
             raise ConfigError(f"k must be in (0, 2) per axis (the label iteration diverges beyond), got {self.k!r}")
