@@ -49,7 +49,7 @@ _ERR_WINDOW = 100  # samples in the running error statistic reported by summary(
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
 SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0, "guard_recent_z": 0.0,
-                                       "label_filter": 1.0}
+                                       "label_filter": 1.0, "guard_joint_ramp": False}
 """settings added after state format 2, with the values that behave as the code did without them"""
 
 
@@ -94,6 +94,12 @@ class CompensatorSettings:
     """the guard's gain also stays at or below its bound over the recent window alone, this many
     standard errors below that window's estimate (a model that harms since a change is cut back
     before the whole window shows it); 0 = no bound from the recent window"""
+    guard_joint_ramp: bool = True
+    """for the first guard_window samples after min_samples every axis gets the smallest axis's
+    gain, so that compensation ramps in on all axes together: compensating one axis changes
+    another's error (xy faster on a worn wheel turns the robot more), which that axis's guard cannot
+    credit to the other while its own evidence is still thin. Afterwards the gains are per axis
+    again, so an axis with nothing to learn holds the others back for one window only"""
     residual_lam: float = 0.0
     """forgetting factor λ of the fast linear residual stacked on the learner (memory ≈ 1/(1 − λ)
     samples); 0 = no residual"""
@@ -139,7 +145,7 @@ class CompensatorSettings:
             raise ConfigError(f"n_extra must be a non-negative integer, got {self.n_extra!r}")
         if not isinstance(self.min_samples, int) or isinstance(self.min_samples, bool) or self.min_samples < 0:
             raise ConfigError(f"min_samples must be a non-negative integer, got {self.min_samples!r}")
-        for name in ("use_acc", "zero_if_v_des_zero", "guard"):
+        for name in ("use_acc", "zero_if_v_des_zero", "guard", "guard_joint_ramp"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_positive_array("input_bounds", self.input_bounds, (self.n_in,))
@@ -244,6 +250,8 @@ class Compensator:
         """the label filter's output after the last sample (stays zero with label_filter = 1)"""
         self.guard = (HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_response, s.guard_change_z,
                                 recent_z=s.guard_recent_z) if s.guard else None)
+        if self.guard is not None:
+            self.guard.coupled = self._ramping(0)
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
         self._good: tuple[Learner, Learner | None] | None = None
         """copies of learner and residual taken while they predicted finite values (never mutated:
@@ -407,8 +415,14 @@ class Compensator:
             # uses: bounded by (error_clip + output bound) / output bound, so one wild measurement
             # cannot overflow the guard's sums
             e0 = (np.clip(err, -self._err_clip, self._err_clip) - dvc) / self._out_bounds
+            self.guard.coupled = self._ramping(self._stats.n_learned)
             self.guard.observe(e0, np.clip(p, -1.0, 1.0), np.full(s.n_axes, moving), dvc / self._out_bounds)
         return LearnResult(lab, err, learning, restored)
+
+    def _ramping(self, n_learned: int) -> bool:
+        """Does the guard couple the axes after n_learned samples (guard_joint_ramp)?"""
+        s = self.settings
+        return s.guard_joint_ramp and n_learned < s.min_samples + s.guard_window
 
     def _restore_good(self) -> None:
         """The learner (or the residual) went non-finite: back to the last good copies, or fresh."""
@@ -463,10 +477,11 @@ class Compensator:
         self.learner.reset()
         if self.residual is not None:
             self.residual.reset()
-        if self.guard is not None:
-            self.guard.reset()
         self._stats = _Stats.fresh(self.settings.n_axes)
         self._dv_filtered = np.zeros(self.settings.n_axes)
+        if self.guard is not None:
+            self.guard.coupled = self._ramping(0)
+            self.guard.reset()
 
     def clip_counts(self) -> dict[str, list[int] | None]:
         st = self._stats
@@ -552,6 +567,7 @@ class Compensator:
                 if (state["guard"] is None) != (comp.guard is None):
                     raise StateError("compensator guard state does not match settings.guard")
                 if comp.guard is not None:
+                    comp.guard.coupled = comp._ramping(stats.n_learned)
                     comp.guard.set_state(state["guard"])
                     if comp.frozen:
                         comp.guard.settle()  # as freeze() left it
@@ -661,8 +677,9 @@ class _CompiledSteps:
         gs = (g.s_ee, g.s_ep, g.s_pp, g.weight, g.gain, g.realised, g.recent, g.changes) if g is not None else self.no_guard
         lab, err, out_r = np.empty(n), np.empty(n), self.out_r
         a = 1.0 / min(st.err_count + 1, _ERR_WINDOW)
+        coupled = g is not None and comp._ramping(st.n_learned + 1)
         try:
-            status = ck.learn_step(state, dva, vm, lrn._data, lrn._ist, lrn._fp, lrn._ws, *res, self.cp, a,
+            status = ck.learn_step(state, dva, vm, lrn._data, lrn._ist, lrn._fp, lrn._ws, *res, self.cp, a, float(coupled),
                                    st.err_ms, st.error_clipped, st.label_clipped, st.prediction_clipped, *gs,
                                    comp._dv_filtered, lab, err, out_r)
         except TypeError:  # e.g. a 2-D array: the Python path names the problem
@@ -680,5 +697,6 @@ class _CompiledSteps:
         st.n_learned += 1
         st.err_count += 1
         if g is not None:
+            g.coupled = coupled
             g.gain_list = g.gain.tolist()
         return LearnResult(lab, err, True, False)

@@ -189,7 +189,7 @@ _LEARN_SIG = types.int64(
     _SAMPLE, _SAMPLE, _SAMPLE,  # state, delta_v applied, v_meas
     _RECORDS, _COUNTERS, _VEC, _VEC,  # LWPR data, ist, fp, ws
     _MAT, _MAT, types.uint64[::1], _VEC, _MAT, _MAT,  # residual RLS: M, W, rng, par, L, scratch
-    _VEC, types.float64,  # cp, the error statistic's step a
+    _VEC, types.float64, types.float64,  # cp, the error statistic's step a, the guard couples the axes (1) or not
     _VEC, _IVEC, _IVEC, _IVEC,  # err_ms, error_clipped, label_clipped, prediction_clipped
     _VEC, _VEC, _VEC, _VEC, _VEC,  # guard: s_ee, s_ep, s_pp, weight, gain
     _MAT, _MAT, _IVEC,  # guard: realised, recent, changes
@@ -199,7 +199,7 @@ _LEARN_SIG = types.int64(
 
 
 @njit(_LEARN_SIG, cache=True, nogil=True)
-def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp, a,
+def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp, a, coupled,
                err_ms, error_clipped, label_clipped, prediction_clipped,
                s_ee, s_ep, s_pp, weight, gain, realised, recent, changes, dvf, lab, err, out_r):
     """Compensator.learn for a learning (not frozen) compensator whose prediction is finite.
@@ -310,4 +310,11 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
         if change_z > 0.0:
             detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr)
         refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, cp[CP_RECENT_Z], corr, gain)
+        if coupled != 0.0:  # HarmGuard._set_gain: every axis the smallest gain
+            m = gain[0]
+            for i in range(1, n):
+                if gain[i] < m:
+                    m = gain[i]
+            for i in range(n):
+                gain[i] = m
     return DONE

@@ -80,6 +80,8 @@ class HarmGuard:
         # spreads a sample over about 2s), so fewer of them are independent
         self.correlation = float(correlation)
         self.beta_recent = 1.0 - 1.0 / max(float(window) * RECENT_FRACTION, 2.0 * self.correlation + 1.0)
+        self.coupled = False
+        """every axis gets the smallest axis's gain (the compensator sets it while compensation ramps in)"""
         self.reset()
 
     def reset(self) -> None:
@@ -161,6 +163,8 @@ class HarmGuard:
             r = _bound(r_star, r_se, self.recent_z)
             r[~np.isfinite(r)] = 0.0
             g = np.where(r_ok, np.minimum(g, r), g)
+        if self.coupled:
+            g = np.full_like(g, g.min())
         self.gain = g
         self.gain_list = g.tolist()
 

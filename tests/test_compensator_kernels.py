@@ -33,6 +33,7 @@ VARIANTS = {
     # the label unfiltered (the presets filter it), and a stronger filter with the guard's own lag on top
     "label_unfiltered": {"label_filter": 1.0},
     "label_filtered_guard_lagged": {"label_filter": 2.5, "guard_response": 3.0},
+    "guard_per_axis_from_the_start": {"guard_joint_ramp": False},
 }
 
 

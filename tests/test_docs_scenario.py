@@ -17,5 +17,7 @@ def test_scenario_example_runs() -> None:
         exec(compile(code, "docs/scenarios.md", "exec"), {"__name__": "scenario"})
     rows = dict(line.split(" ", 1) for line in out.getvalue().strip().splitlines())
     assert set(rows) == {"none", "lwpr"}
-    last = {k: [float(x) for x in v.split()[-1].split("/")] for k, v in rows.items()}
-    assert last["lwpr"][0] < 0.7 * last["none"][0], rows  # xy error cut in the frozen last iteration
+    its = {k: [[float(x) for x in cell.split("/")] for cell in v.split()] for k, v in rows.items()}
+    assert its["lwpr"][-1][0] < 0.7 * its["none"][-1][0], rows  # xy error cut in the frozen last iteration
+    for lw, no in zip(its["lwpr"], its["none"]):  # and no harm on either axis in any iteration
+        assert lw[0] <= 1.05 * no[0] and lw[1] <= 1.05 * no[1], rows

@@ -269,3 +269,29 @@ def test_old_states_and_logs_restore_with_the_guard_as_it_was() -> None:
     assert CompensatorSettings().guard_change_z > 0.0
     with pytest.raises(ConfigError, match="guard_response"):
         CompensatorSettings(guard_response=0.5)
+
+
+def test_axes_ramp_in_together_for_one_window_then_per_axis() -> None:
+    """guard_joint_ramp: while compensation ramps in, an axis whose evidence is thin (here one with
+    nothing but noise to learn) holds the other axis at its gain; after one guard window it no
+    longer does, and without the setting it never did."""
+    def run(joint: bool) -> list[list[float]]:
+        s = CompensatorSettings(n_axes=2, use_acc=False, min_samples=200, guard_window=300.0,
+                                guard_joint_ramp=joint)
+        comp = Compensator(make("rls", 2, 2, lam=0.999, delta=0.1), s)
+        rng = np.random.default_rng(1)
+        gains = []
+        for i in range(1200):
+            v = np.array([np.sin(0.02 * i), np.cos(0.013 * i)])
+            pred = comp.predict(v)
+            # axis 0 loses 20 % of its speed (learnable); axis 1 only has measurement noise
+            meas = pred.v_cmd * np.array([0.8, 1.0]) + rng.normal(0.0, [0.002, 0.05])
+            comp.learn(pred.state, pred.delta_v, meas)
+            gains.append(list(comp.guard.gain_list))
+        return gains
+
+    joint, per_axis = run(True), run(False)
+    ramp = joint[200:499]  # samples 201..499: learned < min_samples + guard_window
+    assert all(g[0] == g[1] for g in ramp)
+    assert max(g[0] for g in per_axis[200:499]) > 0.5 > max(g[0] for g in ramp)  # held back, then not
+    assert joint[-1][0] > 0.8 and joint[-1][0] > joint[-1][1] + 0.3, joint[-1]
