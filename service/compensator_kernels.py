@@ -3,8 +3,9 @@
 :func:`predict_step` is ``Compensator.predict_lists`` for an LWPR learner (with or without the RLS
 residual): normalisation, the learner, the residual, the finiteness test, the output bounds, the
 guard's gain and v_des + Δv. :func:`learn_step` is the common case of ``Compensator.learn``: the
-label filter, the label, the prequential prediction, the learner's and the residual's updates, the running error
-statistics and the guard's update, with the GIL released throughout.
+label filter, the label, the prequential prediction, the learner's and the residual's updates, the
+running error statistics and the guard's update (its axes coupled while compensation ramps in),
+with the GIL released throughout.
 
 Both repeat the numpy / Python operations of the Python path element by element, in the same
 order, so the results agree bit for bit (tests/test_compensator_kernels.py checks it on streams
@@ -189,7 +190,7 @@ _LEARN_SIG = types.int64(
     _SAMPLE, _SAMPLE, _SAMPLE,  # state, delta_v applied, v_meas
     _RECORDS, _COUNTERS, _VEC, _VEC,  # LWPR data, ist, fp, ws
     _MAT, _MAT, types.uint64[::1], _VEC, _MAT, _MAT,  # residual RLS: M, W, rng, par, L, scratch
-    _VEC, types.float64, types.float64,  # cp, the error statistic's step a, the guard couples the axes (1) or not
+    _VEC, types.float64, types.float64,  # cp, the error statistic's step a, axes coupled (1) or not
     _VEC, _IVEC, _IVEC, _IVEC,  # err_ms, error_clipped, label_clipped, prediction_clipped
     _VEC, _VEC, _VEC, _VEC, _VEC,  # guard: s_ee, s_ep, s_pp, weight, gain
     _MAT, _MAT, _IVEC,  # guard: realised, recent, changes

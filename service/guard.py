@@ -21,7 +21,9 @@ whose predictions do not line up with the errors) g stays near 0 and compensatio
 as the evidence grows; on an axis where the model stops helping g falls back towards 0, and it
 rises again when the model helps. (The exponential window's effective size is about twice its nominal one, so the
 standard error errs large and the bound is conservative: the effective z is about 1.4 × z.)
-The gain is also held at or below the same bound taken over the recent window alone (the last
+While ``coupled`` (the compensator's joint ramp-in, ``guard_joint_ramp``), every axis gets the
+smallest axis's gain. The gain is also held at or below the same bound taken over the recent
+window alone (the last
 fifth of the window, with ``recent_z`` standard errors): a change that makes the model harm now (a
 repaired wheel that the model still compensates) shows there first, while the whole window still
 vouches for the model.
