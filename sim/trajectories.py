@@ -226,6 +226,52 @@ def turn_in_place(angle: float = 2 * math.pi, omega_max: float = 0.3, alpha: flo
     return Trajectory("turn_in_place", dt, np.zeros((n, 2)), heading, np.zeros((n, 2)), w)
 
 
+def _trapezoid(distance: float, peak: float, rate: float, dt: float) -> np.ndarray:
+    """Speed samples that cover ``distance`` from rest to rest: accelerate at ``rate``, cruise at
+    ``peak`` (or less, on a short leg), brake at ``rate``."""
+    peak = min(peak, math.sqrt(distance * rate))
+    t_ramp = peak / rate
+    total = 2 * t_ramp + max(0.0, (distance - peak * t_ramp) / peak) if peak > 0 else 0.0
+    t = np.arange(int(math.ceil(total / dt)) + 1) * dt
+    return np.minimum.reduce([np.full(len(t), peak), rate * t, np.maximum(rate * (total - t), 0.0)])
+
+
+def legs_and_turns(
+    points, *, name: str = "legs_and_turns", v_max: float = 0.3, acc: float = 0.5, omega_max: float = 0.3,
+    alpha: float = 1.0, closed: bool = False, laps: int = 1, dt: float = 0.025,
+) -> Trajectory:
+    """A skid-steer robot's path: facing the first leg, drive straight to the next point, stop, turn in
+    place to face the leg after it, and so on (heading along the path). Each leg and each turn has a
+    trapezoidal profile under its limits (``v_max``/``acc`` driving, ``omega_max``/``alpha`` turning).
+    ``closed`` drives back to the first point and turns to the first leg's heading; ``laps`` repeats a
+    closed path."""
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2 or not np.isfinite(pts).all():
+        raise ValueError(f"points must be finite, shape (N >= 2, 2), got shape {pts.shape}")
+    if min(v_max, acc, omega_max, alpha, dt) <= 0 or laps < 1 or (laps > 1 and not closed):
+        raise ValueError("v_max, acc, omega_max, alpha and dt must be > 0, laps >= 1 (> 1 only when closed)")
+    legs = np.diff(np.vstack([pts, pts[:1]]) if closed else pts, axis=0)
+    legs = legs[np.linalg.norm(legs, axis=1) > 1e-12]
+    if not len(legs):
+        raise ValueError("the path has no length")
+    headings = np.arctan2(legs[:, 1], legs[:, 0])
+    speeds, rates = [], []
+    for lap in range(laps):
+        for i, leg in enumerate(legs):
+            v = _trapezoid(float(np.linalg.norm(leg)), v_max, acc, dt)
+            speeds.append(v), rates.append(np.zeros_like(v))
+            if i + 1 < len(legs) or closed:
+                turn = (headings[(i + 1) % len(legs)] - headings[i] + math.pi) % (2 * math.pi) - math.pi
+                if abs(turn) > 1e-9:
+                    w = math.copysign(1.0, turn) * _trapezoid(abs(turn), omega_max, alpha, dt)
+                    speeds.append(np.zeros_like(w)), rates.append(w)
+    speed, omega = np.concatenate(speeds), np.concatenate(rates)
+    heading = headings[0] + np.concatenate([[0.0], np.cumsum(0.5 * (omega[1:] + omega[:-1]) * dt)])
+    vel = np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)
+    pos = pts[0] + np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)])
+    return Trajectory(name, dt, pos, heading, vel, omega)
+
+
 def ssl_set() -> dict[str, Trajectory]:
     """The paper's three SSL trajectories (Fig. 4)."""
     return {"circle": circle(), "rectangle": rounded_rectangle(), "star": star()}

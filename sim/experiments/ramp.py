@@ -79,7 +79,7 @@ def label(ctrl: str, imu: bool) -> str:
 def plan(opts: Options) -> dict:
     """Both creep models in every run (the page compares them); quick runs fewer cases and iterations."""
     if opts.quick:
-        return {"cases": [("none", False), ("lwpr", False), ("lwpr", True)], "learn": 3, "frozen": 0, "models": list(MODELS)}
+        return {"cases": [("none", False), ("lwpr", False), ("lwpr", True)], "learn": 5, "frozen": 0, "models": list(MODELS)}
     return {"cases": list(CASES), "learn": 5, "frozen": 1, "models": list(MODELS)}
 
 
@@ -114,7 +114,13 @@ def run_model(model: str, p: dict, opts: Options, progress: Progress) -> dict:
     r = tracked_run("none", tr, oracle_ramp(ramp), False, seed_for(opts.seed, "ramp", 0), backend=opts.backend,
                     plant_params=ORACLE_PLANT)
     oracle_rows, _ = drive(r, [True], metrics, progress, f"{tag}oracle")
+    # yaw-exact: the turn at exactly the commanded yaw rate and no other compensation (both creeps kept),
+    # what following the commanded turn alone does to v's error (the creep grows with |ω|)
+    r = tracked_run("none", tr, replace(ramp, yaw_gain=0.0), False, seed_for(opts.seed, "ramp", 0),
+                    backend=opts.backend, plant_params=ORACLE_PLANT)
+    yaw_exact_rows, _ = drive(r, [True], metrics, progress, f"{tag}yaw-exact")
     out = {"model": model, "ramp": ramp.__dict__, "results": results, "oracle": oracle_rows[0],
+           "yaw_exact": yaw_exact_rows[0],
            "summary": summarise(results, p, oracle_rows[0], ramp)}
     if headline:
         out["traces"], out["show_iteration"] = traces, show_it
@@ -124,7 +130,7 @@ def run_model(model: str, p: dict, opts: Options, progress: Progress) -> dict:
 def run(opts: Options) -> dict:
     p = plan(opts)
     n_it = p["learn"] + p["frozen"]
-    progress = Progress(len(p["models"]) * (len(p["cases"]) * n_it + 1) + 1, "ramp")
+    progress = Progress(len(p["models"]) * (len(p["cases"]) * n_it + 2) + 1, "ramp")
     models = {m: run_model(m, p, opts, progress) for m in p["models"]}
     # sanity reference: the same turn on flat ground, uncompensated (the tracks cannot slide sideways)
     r = tracked_run("none", turn_in_place(), FLAT, False, seed_for(opts.seed, "ramp", 1), backend=opts.backend)

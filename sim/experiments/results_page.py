@@ -395,7 +395,24 @@ def _ramp_claims(rp: dict) -> str:
         "drift compared with the uncompensated robot, which stops "
         f"{abs(rp['results']['none'][-1]['heading_err_end_deg']):.0f}° short and so creeps for a shorter time "
         "and, with a slower turn, at a lower rate.\n")
-    return text
+    return text + _ramp_no_harm_text(rp)
+
+
+def _ramp_no_harm_text(rp: dict) -> str:
+    """What the learners without IMU do to v's error, against the robot that only turns as commanded."""
+    ye, none = rp.get("yaw_exact"), rp["results"].get("none")
+    no_imu = [c for c in ("lwpr", "sogp") if c in rp["results"]]
+    if not ye or not none or not no_imu:
+        return ""
+    base = none[-1]["vel_rmse"][0]
+    got = ", ".join(f"{c.upper()} {r[-1]['vel_rmse'][0] / base:.2f}" for c, r in ((c, rp["results"][c]) for c in no_imu))
+    return (f"\n*No harm, the learners without IMU.* Their error on v is {got} × the uncompensated robot's (last "
+            f"iteration). The uncompensated robot on a plant that turns exactly at the commanded yaw rate, with no "
+            f"compensation of v at all, has {ye['vel_rmse'][0] / base:.2f} ×: the creep that is v's error grows with "
+            "|ω|, and following the commanded turn is what the learners do on ω. Without roll and pitch the "
+            "heading-dependent creep on v cannot be cancelled, so their ratio on v is the price of the yaw rate "
+            f"({none[-1]['vel_rmse'][1]:.3f} → {rp['results'][no_imu[0]][-1]['vel_rmse'][1]:.3f} rad/s), not harm "
+            "of their Δv on v. The shipped preset takes the IMU inputs (the `+imu` rows).\n")
 
 
 def _ramp_bound_text(block: dict, k: str) -> str:
