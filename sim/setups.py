@@ -117,7 +117,8 @@ class Backend:
 
     def compensation(self, robot_id: str, cls: RobotClass) -> Compensation:
         """A robot's compensation as the robot class configures it (learner, settings, τ, tolerance)."""
-        return LocalCompensation(cls.make_compensator(), cls.tau, cls.tolerance, history=max(cls.history, 4096))
+        return LocalCompensation(cls.make_compensator(), cls.tau, cls.tolerance, history=max(cls.history, 4096),
+                                 tau_auto=cls.tau_auto)
 
     def close(self) -> None:
         pass

@@ -290,3 +290,15 @@ def test_from_path_agrees_with_itself_on_uneven_points() -> None:
         from_path([[0.0, 0.0]])
     with pytest.raises(ValueError):
         from_path([[0.0, 0.0], [_m.nan, 1.0]])
+
+
+def test_the_in_process_backend_measures_tau_when_the_class_says_auto():
+    """A robot class with ``tau = "auto"`` pairs by the measured delay in-process too, as the server
+    does (the backend used to drop the flag and pair at the configured τ)."""
+    from ffcomp.service.config import parse_fleet
+    from ffcomp.sim.setups import Backend
+
+    fleet = parse_fleet('[classes.a]\npreset = "ssl_omni"\ntau = "auto"\n[classes.f]\npreset = "ssl_omni"\n'
+                        '[robots]\ndefault = "a"\n[robots.patterns]\n"fixed*" = "f"\n')
+    assert Backend().compensation("r", fleet.class_for("r")).pairer.delay.auto
+    assert not Backend().compensation("fixed", fleet.class_for("fixed")).pairer.delay.auto
