@@ -17,8 +17,10 @@
     [classes.ssl]
     preset = "ssl_omni"            # optional: start from a shipped preset (service/presets/*.toml)
     learner = "lwpr"               # lwpr | rls | sogp
-    tau = 0.1                      # s, command -> measurement delay (sender's clock); or "auto":
-                                   # measured online, the preset's tau until then (docs/wire.md)
+    tau = 0.1                      # s, command -> measurement delay (sender's clock); a number alone is
+                                   # fixed; "auto": measured online from the preset's tau (docs/wire.md);
+                                   # without tau, the preset's
+    tau_auto = true                # optional: measure τ starting from tau (true), or keep it fixed (false)
     tolerance = 0.01               # s, pairing tolerance around t_meas - tau
     history = 2048                 # commands kept per robot for pairing
     [classes.ssl.params]           # learner hyper-parameters (merged over the preset's)
@@ -61,7 +63,7 @@ INPUT_LIMIT_FACTOR = 1000.0
 """an input (v_des, a_des, extra, v_meas) beyond this many times its class's input bound is refused:
 no robot reaches it, and 1e154 or more overflows the squared error statistics to inf"""
 
-_CLASS_KEYS = ("preset", "learner", "tau", "tolerance", "history", "params", "settings")
+_CLASS_KEYS = ("preset", "learner", "tau", "tau_auto", "tolerance", "history", "params", "settings")
 _SERVER_KEYS = ("queue_size", "publish_interval", "publish_budget", "summary_interval", "summary_budget", "max_robots",
                 "evict_idle_s", "new_robots_per_s", "new_robots_burst")
 _TOP_KEYS = ("server", "classes", "robots")
@@ -252,10 +254,19 @@ def _robot_class(name: str, t: dict[str, Any]) -> RobotClass:
         settings = CompensatorSettings.from_dict(settings_d)
     except (ConfigError, TypeError) as exc:
         raise ConfigError(f"{path}.settings: {exc}") from None
-    tau_auto = t.get("tau") == "auto"  # the preset's (or the default) τ is the starting point
-    if isinstance(t.get("tau"), str) and not tau_auto:
-        raise ConfigError(f'{path}.tau: must be a finite number >= 0 or "auto", got {t["tau"]!r}')
-    tau = _number(base.get("tau", 0.1) if tau_auto else t.get("tau", base.get("tau", 0.1)), f"{path}.tau", minimum=0.0)
+    # tau = "auto" measures τ from the preset's (or the default) τ; tau_auto says whether a τ is
+    # measured (from that τ) or fixed; a number alone fixes τ, also over a preset that measures it;
+    # neither takes the preset's τ, measured if the preset says so
+    given, flag = t.get("tau"), t.get("tau_auto")
+    if isinstance(given, str) and given != "auto":
+        raise ConfigError(f'{path}.tau: must be a finite number >= 0 or "auto", got {given!r}')
+    if flag is not None and not isinstance(flag, bool):
+        raise ConfigError(f"{path}.tau_auto: must be true or false, got {flag!r}")
+    if given == "auto" or flag is not None:
+        tau_auto = given == "auto" or bool(flag)
+    else:
+        tau_auto = given is None and base.get("tau_auto", False) is True
+    tau = _number(base.get("tau", 0.1) if given is None or given == "auto" else given, f"{path}.tau", minimum=0.0)
     tolerance = _number(t.get("tolerance", base.get("tolerance", 0.01)), f"{path}.tolerance", minimum=0.0)
     history = _integer(t.get("history", base.get("history", 2048)), f"{path}.history", minimum=1)
     cls = RobotClass(name, learner, params, settings, tau, tolerance, history, tau_auto)

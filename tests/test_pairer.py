@@ -387,6 +387,24 @@ def test_tau_auto_in_the_fleet_file() -> None:
         parse_fleet('[classes.c]\npreset = "ssl_omni"\ntau = "sometimes"\n')
 
 
+def test_tau_auto_measures_from_the_given_tau_and_round_trips_through_the_sims_fleet_file() -> None:
+    """tau_auto = true measures τ starting from the class's own tau; false, or a number alone, keeps it
+    fixed. The fleet file that `--via-server` writes keeps both (it used to drop "auto")."""
+    from ffcomp.sim.remote import fleet_toml
+
+    fleet = parse_fleet('[classes.a]\nlearner = "rls"\ntau = 0.13\ntau_auto = true\n'
+                        '[classes.b]\npreset = "ssl_omni"\ntau = "auto"\ntau_auto = false\n'
+                        '[classes.c]\nlearner = "rls"\ntau = 0.07\n[robots]\ndefault = "a"\n')
+    a, b, c = fleet.classes["a"], fleet.classes["b"], fleet.classes["c"]
+    assert (a.tau, a.tau_auto) == (0.13, True)
+    assert (b.tau, b.tau_auto) == (0.1, True)  # "auto" says so itself
+    assert (c.tau, c.tau_auto) == (0.07, False)
+    again = parse_fleet(fleet_toml(dict(fleet.classes))).classes
+    assert {k: (v.tau, v.tau_auto) for k, v in again.items()} == {"a": (0.13, True), "b": (0.1, True), "c": (0.07, False)}
+    with pytest.raises(ConfigError, match="classes.d.tau_auto: must be true or false"):
+        parse_fleet('[classes.d]\nlearner = "rls"\ntau_auto = 1\n')
+
+
 # --------------------------------------------------------------------------- the server's view
 @pytest.mark.parametrize("auto", [False, True])
 def test_worker_reports_a_delay_that_differs_from_the_configured_tau(auto: bool) -> None:
