@@ -1,11 +1,11 @@
-"""bench/gil_wait.py, bench/gc_history.py, bench/fleet_memory.py and bench/profile_service.py: their
-outputs' layout (no timings asserted)."""
+"""bench/gil_wait.py, bench/gc_history.py, bench/fleet_memory.py, bench/learning_path.py and
+bench/profile_service.py: their outputs' layout (no timings asserted)."""
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from ffcomp.bench import gc_history, gil_wait
+from ffcomp.bench import gc_history, gil_wait, learning_path
 from ffcomp.bench.profile_service import summarise
 
 RAW = """\
@@ -52,3 +52,18 @@ def test_fleet_memory_second_pass_fills_the_histories_further() -> None:
     res = fleet_memory.run(3, 40, top=0, trace=False)
     assert res["pass1"]["history_held"] == 3 * 40 and res["pass2"]["history_held"] == 3 * 80
     assert res["pass2"]["robots"] == 3 and res["pass2"]["dropped"] == 0
+
+
+def test_learning_path_learns_at_each_gathering_interval_and_times_its_parts(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "lp.json"
+    assert learning_path.main(["--seconds", "0.6", "--warmup", "1.2", "--robots", "2", "--gather", "0", "0.05",
+                               "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert [r["gather_s"] for r in res["runs"]] == [0.0, 0.05]
+    for r in res["runs"]:
+        assert r["learned"] > 50 and r["worker_cpu_us_per_sample"] > 0
+        assert set(r["parts_us_per_sample"]) == {"learn", "pair_observe", "pair_command", "publish"}
+        assert r["parts_us_per_sample"]["learn"] > 0
+    assert "gather (s)" in capsys.readouterr().out
+    from ffcomp.service.compensator import Compensator
+    assert not hasattr(Compensator.learn, "__wrapped__")  # the timers are gone after the run
