@@ -256,15 +256,17 @@ def legs_and_turns(
         raise ValueError("the path has no length")
     headings = np.arctan2(legs[:, 1], legs[:, 0])
     speeds, rates = [], []
-    for lap in range(laps):
+    for _ in range(laps):
         for i, leg in enumerate(legs):
             v = _trapezoid(float(np.linalg.norm(leg)), v_max, acc, dt)
-            speeds.append(v), rates.append(np.zeros_like(v))
+            speeds.append(v)
+            rates.append(np.zeros_like(v))
             if i + 1 < len(legs) or closed:
                 turn = (headings[(i + 1) % len(legs)] - headings[i] + math.pi) % (2 * math.pi) - math.pi
                 if abs(turn) > 1e-9:
                     w = math.copysign(1.0, turn) * _trapezoid(abs(turn), omega_max, alpha, dt)
-                    speeds.append(np.zeros_like(w)), rates.append(w)
+                    speeds.append(np.zeros_like(w))
+                    rates.append(w)
     speed, omega = np.concatenate(speeds), np.concatenate(rates)
     heading = headings[0] + np.concatenate([[0.0], np.cumsum(0.5 * (omega[1:] + omega[:-1]) * dt)])
     vel = np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)

@@ -134,8 +134,9 @@ def test_ramp_quick_splits_the_drift_and_the_imu_learner_reaches_the_oracle():
         assert oracle["drift_lateral_m"] > 0.2  # the lateral creep is out of reach of any compensation
         without, with_imu = block["results"]["lwpr"][-1], block["results"]["lwpr+imu"][-1]
         # roll/pitch let the learner cancel the heading-dependent longitudinal creep; what is left is lateral.
-        # The anisotropic model's longitudinal creep is half the isotropic one's: the preset's guard needs
-        # more than the quick run's three passes to confirm compensating it against the velocity noise.
+        # The anisotropic model's longitudinal creep is smaller than the isotropic one's: the preset's guard
+        # confirms compensating it against the velocity noise more slowly, and leaves part of it after five
+        # passes.
         share = 0.1 if block["model"] == "isotropic" else 0.25
         assert with_imu["drift_longitudinal_m"] < share * without["drift_longitudinal_m"]
         assert with_imu["drift_m"] == pytest.approx(oracle["drift_m"], rel=0.1)

@@ -400,7 +400,8 @@ def test_tau_auto_measures_from_the_given_tau_and_round_trips_through_the_sims_f
     assert (b.tau, b.tau_auto) == (0.1, True)  # "auto" says so itself
     assert (c.tau, c.tau_auto) == (0.07, False)
     again = parse_fleet(fleet_toml(dict(fleet.classes))).classes
-    assert {k: (v.tau, v.tau_auto) for k, v in again.items()} == {"a": (0.13, True), "b": (0.1, True), "c": (0.07, False)}
+    assert {k: (v.tau, v.tau_auto) for k, v in again.items()} == {"a": (0.13, True), "b": (0.1, True),
+                                                                   "c": (0.07, False)}
     with pytest.raises(ConfigError, match="classes.d.tau_auto: must be true or false"):
         parse_fleet('[classes.d]\nlearner = "rls"\ntau_auto = 1\n')
 
