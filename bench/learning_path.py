@@ -15,13 +15,11 @@ from __future__ import annotations
 
 import argparse
 import functools
-import math
 import sys
 import time
-from collections import deque
 from typing import Any, Callable
 
-from ffcomp.bench.service import BENCH_FLEET_TOML, MIN_SAMPLES, TAU, write_json
+from ffcomp.bench.service import BENCH_FLEET_TOML, MIN_SAMPLES, TAU, BenchPlant, write_json
 from ffcomp.service.compensator import Compensator
 from ffcomp.service.config import parse_fleet
 from ffcomp.service.pairer import Pairer
@@ -30,11 +28,6 @@ from ffcomp.service.worker import LearningWorker
 
 PARTS: dict[str, tuple[type, str]] = {"learn": (Compensator, "learn"), "pair_observe": (Pairer, "observe"),
                                       "pair_command": (Pairer, "command"), "publish": (RobotSlot, "publish")}
-
-
-def _v_des(i: int, t: float) -> list[float]:
-    w, ph = 2 * math.pi * 0.2, 0.7 * i  # the service bench's robots
-    return [0.8 * math.sin(w * t + ph) + 0.2, 0.5 * math.cos(w * t + ph), 2.0 * math.sin(0.5 * w * t + ph)]
 
 
 def _timed(spent: dict[str, float], on: list[bool]) -> Callable[[], None]:
@@ -64,8 +57,7 @@ def run(gather: float, seconds: float, robots: int = 11, hz: float = 100.0, warm
     slots = [RobotSlot(f"b{i:02d}", cls) for i in range(robots)]
     worker = LearningWorker(capacity=10_000, publish_interval=0.05, summary_interval=1.0, slots=lambda: slots,
                             publish_budget=1000.0, summary_budget=200.0)
-    lag = max(1, round(TAU * hz))
-    sent: list[deque] = [deque() for _ in range(robots)]
+    plants = [BenchPlant(i, hz) for i in range(robots)]  # the service bench's robots
     spent = {name: 0.0 for name in PARTS}
     on = [False]
     undo = _timed(spent, on)
@@ -74,15 +66,14 @@ def run(gather: float, seconds: float, robots: int = 11, hz: float = 100.0, warm
     try:
         while (now := time.monotonic() - start) < warmup + seconds:
             t = tick / hz
-            for i, slot in enumerate(slots):
-                state = slot.state_from({"v_des": _v_des(i, t), "t": t, "seq": tick})
+            for plant, slot in zip(plants, slots):
+                state = slot.state_from({"v_des": plant.v_des(t), "t": t, "seq": tick})
                 dv, v_cmd, _ = slot.published.comp.predict_lists(state)
                 worker.push_command(slot, (t, tick, state, tuple(dv)))
-                sent[i].append((t, v_cmd))
-                if len(sent[i]) > lag:  # the command sent lag ticks ago comes back, disturbed
-                    t_cmd, v = sent[i].popleft()
-                    worker.push_observe(slot, {"v_meas": [v[0] + 0.1 + 0.01 * i, v[1] - 0.05, v[2] + 0.2],
-                                               "t": t_cmd + TAU})
+                plant.commanded(t, v_cmd, tick)
+                due = plant.measurement_due()  # the command sent τ ago comes back, disturbed
+                if due is not None:
+                    worker.push_observe(slot, {"v_meas": due[1], "t": due[0]})
             if counted_from is None and now >= warmup:
                 counted_from, on[0] = sum(s.n for s in slots), True
             if now >= next_batch:

@@ -239,11 +239,11 @@ class Tally:
 
 
 # --------------------------------------------------------------------------- plant
-class SimRobot:
-    """Bench robot: smooth v_des, the command issued τ ago comes back as v_cmd + disturbance."""
+class BenchPlant:
+    """The bench robot's motion: smooth v_des, the command issued τ ago comes back as v_cmd +
+    disturbance (no client: bench/learning_path.py drives it in-process)."""
 
-    def __init__(self, client: Any, robot_id: str, index: int, hz: float) -> None:
-        self.bot = client.robot(robot_id)
+    def __init__(self, index: int, hz: float) -> None:
         self.phase = 0.7 * index
         self.disturbance = (0.10 + 0.01 * index, -0.05, 0.2)
         self.lag = max(1, round(TAU * hz))
@@ -264,6 +264,14 @@ class SimRobot:
         t_cmd, v_cmd, _ = self.sent.popleft()
         d = self.disturbance
         return t_cmd + TAU, [v_cmd[0] + d[0], v_cmd[1] + d[1], v_cmd[2] + d[2]]
+
+
+class SimRobot(BenchPlant):
+    """Bench robot: the plant, driven through a client."""
+
+    def __init__(self, client: Any, robot_id: str, index: int, hz: float) -> None:
+        super().__init__(index, hz)
+        self.bot = client.robot(robot_id)
 
     def observe_due(self) -> bool:
         """Publish the measurement that is due (one put for this robot)."""

@@ -405,7 +405,7 @@ def _ramp_no_harm_text(rp: dict) -> str:
     if not ye or not none or not no_imu:
         return ""
     base = none[-1]["vel_rmse"][0]
-    got = ", ".join(f"{c.upper()} {r[-1]['vel_rmse'][0] / base:.2f}" for c, r in ((c, rp["results"][c]) for c in no_imu))
+    got = ", ".join(f"{c.upper()} {rp['results'][c][-1]['vel_rmse'][0] / base:.2f}" for c in no_imu)
     return (f"\n*No harm, the learners without IMU.* Their error on v is {got} × the uncompensated robot's (last "
             f"iteration). The uncompensated robot on a plant that turns exactly at the commanded yaw rate, with no "
             f"compensation of v at all, has {ye['vel_rmse'][0] / base:.2f} ×: the creep that is v's error grows with "
