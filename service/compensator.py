@@ -49,7 +49,7 @@ _ERR_WINDOW = 100  # samples in the running error statistic reported by summary(
 GOOD_EVERY = 500  # learned samples between copies of the model as its last good state
 _ERR_STAT_MAX = 1e150  # |ε| beyond this counts as this in the running statistic (no overflow)
 SETTINGS_ADDED_LATER: dict[str, Any] = {"guard_response": 1.0, "guard_change_z": 0.0, "guard_recent_z": 0.0,
-                                       "label_filter": 1.0, "guard_joint_ramp": False}
+                                       "label_filter": 1.0, "guard_joint_ramp": False, "guard_block": 1}
 """settings added after state format 2, with the values that behave as the code did without them"""
 
 
@@ -94,6 +94,10 @@ class CompensatorSettings:
     """the guard's gain also stays at or below its bound over the recent window alone, this many
     standard errors below that window's estimate (a model that harms since a change is cut back
     before the whole window shows it); 0 = no bound from the recent window"""
+    guard_block: int = 1
+    """samples: the guard's standard errors are taken over the means of this many consecutive
+    samples, in which the noise of a velocity measured from successive poses cancels
+    (service/guard.py); 1 = per sample"""
     guard_joint_ramp: bool = True
     """for the first guard_window samples after min_samples every axis gets the smallest axis's
     gain, so that compensation ramps in on all axes together: compensating one axis changes
@@ -145,6 +149,9 @@ class CompensatorSettings:
             raise ConfigError(f"n_extra must be a non-negative integer, got {self.n_extra!r}")
         if not isinstance(self.min_samples, int) or isinstance(self.min_samples, bool) or self.min_samples < 0:
             raise ConfigError(f"min_samples must be a non-negative integer, got {self.min_samples!r}")
+        if not isinstance(self.guard_block, int) or isinstance(self.guard_block, bool) or self.guard_block < 1:
+            raise ConfigError(f"guard_block must be a positive integer (samples; 1: per sample), "
+                              f"got {self.guard_block!r}")
         for name in ("use_acc", "zero_if_v_des_zero", "guard", "guard_joint_ramp"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -249,7 +256,7 @@ class Compensator:
         self._dv_filtered = np.zeros(s.n_axes)
         """the label filter's output after the last sample (stays zero with label_filter = 1)"""
         self.guard = (HarmGuard(s.n_axes, s.guard_window, s.guard_z, s.guard_response, s.guard_change_z,
-                                recent_z=s.guard_recent_z) if s.guard else None)
+                                recent_z=s.guard_recent_z, block=s.guard_block) if s.guard else None)
         if self.guard is not None:
             self.guard.coupled = self._ramping(0)
         self.residual = make("rls", s.n_in, s.n_axes, lam=s.residual_lam, delta=0.1) if s.residual_lam > 0 else None
@@ -624,6 +631,8 @@ class _CompiledSteps:
             cp[ck.CP_BETA], cp[ck.CP_Z], cp[ck.CP_CORRELATION] = g.beta, g.z, g.correlation
             cp[ck.CP_RESPONSE], cp[ck.CP_CHANGE_Z], cp[ck.CP_BETA_RECENT] = g.response, g.change_z, g.beta_recent
             cp[ck.CP_RECENT_Z] = g.recent_z
+            cp[ck.CP_BLOCK], cp[ck.CP_BETA_BLOCK] = g.block, g.beta_block
+            cp[ck.CP_BETA_RECENT_BLOCK] = g.beta_recent_block
         cp[ck.CP_LABEL_FILTER] = s.label_filter
         cp[o_ib:o_ob] = comp._in_bounds
         cp[o_ob:o_ec] = comp._out_bounds
@@ -636,7 +645,7 @@ class _CompiledSteps:
         self.no_residual = (np.zeros((m, m)), np.zeros((n, m)), np.zeros(1, dtype=np.uint64), np.zeros(5),
                             np.zeros((m, m)), np.zeros((3, m)))
         self.no_guard = (*(np.zeros(n) for _ in range(5)), np.zeros((2, n)), np.zeros((4, n)),
-                         np.zeros(n, dtype=np.int64))
+                         np.zeros(n, dtype=np.int64), np.zeros((8, n)), np.zeros((3, n)))
         self.out_r = np.zeros(2)
 
     @classmethod
@@ -674,7 +683,8 @@ class _CompiledSteps:
         ck, n, lrn, st = self.ck, self.n, comp.learner, comp._stats
         r, g = comp.residual, comp.guard
         res = (r._M, r._W, r._rng, r._par, r._L, r._scratch) if r is not None else self.no_residual
-        gs = (g.s_ee, g.s_ep, g.s_pp, g.weight, g.gain, g.realised, g.recent, g.changes) if g is not None else self.no_guard
+        gs = ((g.s_ee, g.s_ep, g.s_pp, g.weight, g.gain, g.realised, g.recent, g.changes, g.block_sums, g.pending)
+              if g is not None else self.no_guard)
         lab, err, out_r = np.empty(n), np.empty(n), self.out_r
         a = 1.0 / min(st.err_count + 1, _ERR_WINDOW)
         coupled = g is not None and comp._ramping(st.n_learned + 1)

@@ -25,8 +25,8 @@ from ffcomp.service.learners import rls as R
 
 # cp: the compensator's constants for one call (built when its model last changed)
 (CP_N_AXES, CP_ZERO_RULE, CP_GUARD, CP_RESIDUAL, CP_BETA, CP_Z, CP_CORRELATION, CP_RESPONSE, CP_CHANGE_Z,
- CP_BETA_RECENT, CP_RECENT_Z, CP_LABEL_FILTER) = range(12)
-CP_SCALARS = 12
+ CP_BETA_RECENT, CP_RECENT_Z, CP_LABEL_FILTER, CP_BLOCK, CP_BETA_BLOCK, CP_BETA_RECENT_BLOCK) = range(15)
+CP_SCALARS = 15
 _ERR_STAT_MAX = 1e150
 
 
@@ -157,15 +157,27 @@ def _estimate(s_ee, s_ep, s_pp, weight, corr):
 
 
 @njit(cache=True, nogil=True)
-def refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, recent_z, corr, gain):
+def _window(s_ee, s_ep, s_pp, weight, blocks, row, i, use_blocks, corr):
+    """HarmGuard._window for one axis: g* from the samples' sums; with blocks, the standard error
+    from the block sums (rows row..row+3 of blocks), evidence where both have it."""
+    g_star, se, ok = _estimate(s_ee, s_ep, s_pp, weight, corr)
+    if use_blocks:
+        _g, se, ok_blocks = _estimate(blocks[row, i], blocks[row + 1, i], blocks[row + 2, i], blocks[row + 3, i], corr)
+        ok = ok and ok_blocks
+    return g_star, se, ok
+
+
+@njit(cache=True, nogil=True)
+def refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, z, recent_z, corr, gain):
     """HarmGuard._set_gain from both windows' estimates, element by element."""
     for i in range(s_ee.shape[0]):
-        g_star, se, ok = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)
+        g_star, se, ok = _window(s_ee[i], s_ep[i], s_pp[i], weight[i], blocks, 0, i, use_blocks, corr)
         g = _clip_scalar_bounds(_np_min(g_star, 2.0 * (g_star - z * se)), 0.0, 1.0)
         if not ok or not math.isfinite(g):
             g = 0.0
         if recent_z > 0.0:
-            r_star, r_se, r_ok = _estimate(recent[0, i], recent[1, i], recent[2, i], recent[3, i], corr)
+            r_star, r_se, r_ok = _window(recent[0, i], recent[1, i], recent[2, i], recent[3, i], blocks, 4, i,
+                                         use_blocks, corr)
             r = _clip_scalar_bounds(_np_min(r_star, 2.0 * (r_star - recent_z * r_se)), 0.0, 1.0)
             if not math.isfinite(r):
                 r = 0.0
@@ -175,15 +187,19 @@ def refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, recent_z, corr, gain):
 
 
 @njit(cache=True, nogil=True)
-def detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr):
+def detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, changes, change_z, corr):
     """HarmGuard._drop_changed, element by element: an axis whose recent g* left the window's
     keeps only the recent evidence."""
     for i in range(s_ee.shape[0]):
-        g_all, se_all, ok_all = _estimate(s_ee[i], s_ep[i], s_pp[i], weight[i], corr)
-        g_new, se_new, ok_new = _estimate(recent[0, i], recent[1, i], recent[2, i], recent[3, i], corr)
+        g_all, se_all, ok_all = _window(s_ee[i], s_ep[i], s_pp[i], weight[i], blocks, 0, i, use_blocks, corr)
+        g_new, se_new, ok_new = _window(recent[0, i], recent[1, i], recent[2, i], recent[3, i], blocks, 4, i,
+                                        use_blocks, corr)
         if ok_all and ok_new and abs(g_new - g_all) > change_z * np.hypot(se_all, se_new):
             changes[i] += 1
             s_ee[i], s_ep[i], s_pp[i], weight[i] = recent[0, i], recent[1, i], recent[2, i], recent[3, i]
+            if use_blocks:
+                for r in range(4):
+                    blocks[r, i] = blocks[4 + r, i]
 
 
 _LEARN_SIG = types.int64(
@@ -193,7 +209,7 @@ _LEARN_SIG = types.int64(
     _VEC, types.float64, types.float64,  # cp, the error statistic's step a, axes coupled (1) or not
     _VEC, _IVEC, _IVEC, _IVEC,  # err_ms, error_clipped, label_clipped, prediction_clipped
     _VEC, _VEC, _VEC, _VEC, _VEC,  # guard: s_ee, s_ep, s_pp, weight, gain
-    _MAT, _MAT, _IVEC,  # guard: realised, recent, changes
+    _MAT, _MAT, _IVEC, _MAT, _MAT,  # guard: realised, recent, changes, block sums, pending block
     _VEC,  # the label filter's output after the last sample
     _VEC, _VEC, _VEC,  # out: label, error, the residual status (out_r[0])
 )
@@ -202,7 +218,7 @@ _LEARN_SIG = types.int64(
 @njit(_LEARN_SIG, cache=True, nogil=True)
 def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp, a, coupled,
                err_ms, error_clipped, label_clipped, prediction_clipped,
-               s_ee, s_ep, s_pp, weight, gain, realised, recent, changes, dvf, lab, err, out_r):
+               s_ee, s_ep, s_pp, weight, gain, realised, recent, changes, blocks, pending, dvf, lab, err, out_r):
     """Compensator.learn for a learning (not frozen) compensator whose prediction is finite.
     Returns DONE; NONFINITE or REFUSED with nothing changed; RESIDUAL_REFUSED after the learner
     learned (as the Python path). After DONE the caller counts the sample (n_learned, the
@@ -283,6 +299,7 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
         active = moving or cp[CP_ZERO_RULE] == 0.0
         beta, z, corr = cp[CP_BETA], cp[CP_Z], cp[CP_CORRELATION]
         response, change_z, beta_recent = cp[CP_RESPONSE], cp[CP_CHANGE_Z], cp[CP_BETA_RECENT]
+        block = cp[CP_BLOCK]
         b = beta if active else 1.0
         br = beta_recent if active else 1.0
         on = 1.0 if active else 0.0
@@ -308,9 +325,24 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
             recent[1, i] = br * recent[1, i] + on * (e0 * pc)
             recent[2, i] = br * recent[2, i] + on * (pc * pc)
             recent[3, i] = br * recent[3, i] + on * 1.0
+            if block > 1.0 and active:  # HarmGuard._gather: a full block's means go into the block sums
+                pending[0, i] += e0
+                pending[1, i] += pc
+                pending[2, i] += 1.0
+                if pending[2, i] >= block:
+                    me = pending[0, i] / block
+                    mp = pending[1, i] / block
+                    bb, bbr = cp[CP_BETA_BLOCK], cp[CP_BETA_RECENT_BLOCK]
+                    for r, v in ((0, block * (me * me)), (1, block * (me * mp)), (2, block * (mp * mp)),
+                                 (3, block * 1.0)):
+                        blocks[r, i] = bb * blocks[r, i] + v
+                        blocks[4 + r, i] = bbr * blocks[4 + r, i] + v
+                    pending[0, i] = 0.0
+                    pending[1, i] = 0.0
+                    pending[2, i] = 0.0
         if change_z > 0.0:
-            detect_change(s_ee, s_ep, s_pp, weight, recent, changes, change_z, corr)
-        refresh_gain(s_ee, s_ep, s_pp, weight, recent, z, cp[CP_RECENT_Z], corr, gain)
+            detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, changes, change_z, corr)
+        refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, z, cp[CP_RECENT_Z], corr, gain)
         if coupled != 0.0:  # HarmGuard._set_gain: every axis the smallest gain
             m = gain[0]
             for i in range(1, n):

@@ -31,6 +31,14 @@ Samples are correlated in time (a 100 Hz stream of a smooth motion), so the
 standard error counts ``correlation`` consecutive samples as one, and the gain stays 0 until the
 window holds more than two such independent samples.
 
+With ``block`` > 1 the standard errors come from the means of ``block`` consecutive (active)
+samples instead (g* still from every sample). A velocity measured from successive poses carries
+the poses' noise differentiated: the noise of consecutive samples cancels in their mean (the mean
+of ten holds the pose noise over ten periods, not over one), while the model's error, smooth
+along the path, stays. Per sample that noise counts in full, and on an axis measured from a noisy
+pose (ω from the heading) it can dwarf what the model corrects: the bound then keeps the gain at
+0 although the model helps. The block sums advance once per block; the gain is set every sample.
+
 Pure numpy, no I/O; the state round-trips through ``get_state``/``from_state``.
 """
 from __future__ import annotations
@@ -59,7 +67,8 @@ GUARD_WINDOW_MIN = 5.0 * CORRELATION
 
 class HarmGuard:
     def __init__(self, n_axes: int, window: float = 500.0, z: float = 2.0, response: float = RESPONSE,
-                 change_z: float = CHANGE_Z, correlation: float = CORRELATION, recent_z: float = RECENT_Z) -> None:
+                 change_z: float = CHANGE_Z, correlation: float = CORRELATION, recent_z: float = RECENT_Z,
+                 block: int = 1) -> None:
         if not window >= 1.0 or not np.isfinite(window):
             raise ConfigError(f"guard_window must be a number of samples >= 1, got {window!r}")
         if not z >= 0.0 or not np.isfinite(z):
@@ -72,6 +81,8 @@ class HarmGuard:
             raise ConfigError(f"guard_recent_z must be >= 0 (0: no bound from the recent window), got {recent_z!r}")
         if not correlation >= 1.0 or not np.isfinite(correlation):
             raise ConfigError(f"guard correlation must be >= 1 sample, got {correlation!r}")
+        if isinstance(block, bool) or not isinstance(block, int) or not 1 <= block <= window:
+            raise ConfigError(f"guard_block must be a whole number of samples in [1, guard_window], got {block!r}")
         self.n_axes = n_axes
         self.beta = 1.0 - 1.0 / float(window)
         self.z = float(z)
@@ -82,6 +93,10 @@ class HarmGuard:
         # spreads a sample over about 2s), so fewer of them are independent
         self.correlation = float(correlation)
         self.beta_recent = 1.0 - 1.0 / max(float(window) * RECENT_FRACTION, 2.0 * self.correlation + 1.0)
+        self.block = block
+        # the windows' decay over one block (a block advances the sums once, by `block` samples)
+        self.beta_block = self.beta ** block
+        self.beta_recent_block = self.beta_recent ** block
         self.coupled = False
         """every axis gets the smallest axis's gain (the compensator sets it while compensation ramps in)"""
         self.reset()
@@ -99,6 +114,10 @@ class HarmGuard:
         """the same four sums (s_ee, s_ep, s_pp, weight) over the recent window"""
         self.changes = np.zeros(n, dtype=np.int64)
         """per axis: times the recent evidence disagreed with the window's and replaced it"""
+        self.block_sums = np.zeros((8, n))
+        """block > 1: the four sums over block means, whole window (rows 0–3) and recent (rows 4–7)"""
+        self.pending = np.zeros((3, n))
+        """the block being gathered (block > 1): sums of e0 and p, and its sample count, per axis"""
         self.gain = np.zeros(n)
         self.gain_list: list[float] = [0.0] * n
         """the same gains as Python floats, for the predict hot path"""
@@ -121,15 +140,49 @@ class HarmGuard:
         self.weight = b * self.weight + on
         br = np.where(active, self.beta_recent, 1.0)
         self.recent = br * self.recent + on * np.array([e0 * e0, e0 * p, p * p, np.ones_like(p)])
+        if self.block > 1:
+            self._gather(e0, p, active)
         # each window's estimate once per sample: the change test and the gain both use them
         whole = self._whole()
-        recent = _estimate(*self.recent, self.correlation)
+        recent = self._recent()
         if self.change_z > 0.0 and self._drop_changed(whole, recent):
             whole = self._whole()
         self._set_gain(whole, recent)
 
+    def _gather(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray) -> None:
+        """Add an active sample to the block; a full block's means go into the block sums."""
+        q = self.pending
+        # an inactive axis's block is left as it is (not even + 0.0, which would turn a -0.0 sum)
+        q[0] = np.where(active, q[0] + e0, q[0])
+        q[1] = np.where(active, q[1] + p, q[1])
+        q[2] = np.where(active, q[2] + 1.0, q[2])
+        full = q[2] >= self.block
+        if not full.any():
+            return
+        n = float(self.block)
+        e0, p = q[0] / n, q[1] / n
+        on = full * n
+        sums = on * np.array([e0 * e0, e0 * p, p * p, np.ones_like(p)])
+        bs = self.block_sums
+        bs[:4] = np.where(full, self.beta_block, 1.0) * bs[:4] + sums
+        bs[4:] = np.where(full, self.beta_recent_block, 1.0) * bs[4:] + sums
+        q[:, full] = 0.0
+
     def _whole(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return _estimate(self.s_ee, self.s_ep, self.s_pp, self.weight, self.correlation)
+        return self._window((self.s_ee, self.s_ep, self.s_pp, self.weight), self.block_sums[:4])
+
+    def _recent(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._window(tuple(self.recent), self.block_sums[4:])
+
+    def _window(self, sums: tuple[np.ndarray, ...], block_sums: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(g*, its standard error, evidence) of one window: with blocks, g* from the samples and
+        the standard error from the block means, evidence where both have it."""
+        g_star, se, ok = _estimate(*sums, self.correlation)
+        if self.block > 1:
+            _, se, ok_blocks = _estimate(*block_sums, self.correlation)
+            ok = ok & ok_blocks
+        return g_star, se, ok
 
     def _drop_changed(self, whole: tuple[np.ndarray, ...], recent: tuple[np.ndarray, ...]) -> bool:
         """Where the recent window's g* differs from the whole window's by more than CHANGE_Z
@@ -143,6 +196,8 @@ class HarmGuard:
         self.changes += changed
         self.s_ee, self.s_ep, self.s_pp, self.weight = (np.where(changed, r, a) for r, a in zip(
             self.recent, (self.s_ee, self.s_ep, self.s_pp, self.weight)))
+        if self.block > 1:
+            self.block_sums[:4] = np.where(changed, self.block_sums[4:], self.block_sums[:4])
         return True
 
     def settle(self) -> None:
@@ -153,7 +208,7 @@ class HarmGuard:
 
     def refresh(self) -> None:
         """The gains again from the evidence, the recent window's bound included (learning resumes)."""
-        self._set_gain(self._whole(), _estimate(*self.recent, self.correlation))
+        self._set_gain(self._whole(), self._recent())
 
     def _set_gain(self, whole: tuple[np.ndarray, ...], recent: tuple[np.ndarray, ...] | None) -> None:
         g_star, se, ok = whole
@@ -184,7 +239,8 @@ class HarmGuard:
     def get_state(self) -> dict[str, Any]:
         return {"s_ee": self.s_ee.tolist(), "s_ep": self.s_ep.tolist(), "s_pp": self.s_pp.tolist(),
                 "weight": self.weight.tolist(), "realised": self.realised.tolist(), "recent": self.recent.tolist(),
-                "changes": self.changes.tolist()}
+                "changes": self.changes.tolist(), "block_sums": self.block_sums.tolist(),
+                "pending": self.pending.tolist()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         try:
@@ -194,10 +250,11 @@ class HarmGuard:
         for k, a in arrays.items():
             if a.shape != (self.n_axes,) or not np.isfinite(a).all():
                 raise StateError(f"guard state {k} must be {self.n_axes} finite numbers, got {state[k]!r:.80}")
-        # the realised Δv, the recent window and the change count came later: a state without them
-        # restores with them empty
+        # the realised Δv, the recent window, the change count and the blocks came later: a state
+        # without them restores with them empty
         extra: dict[str, np.ndarray] = {}
-        for k, shape in (("realised", (2, self.n_axes)), ("recent", (4, self.n_axes)), ("changes", (self.n_axes,))):
+        for k, shape in (("realised", (2, self.n_axes)), ("recent", (4, self.n_axes)), ("changes", (self.n_axes,)),
+                         ("block_sums", (8, self.n_axes)), ("pending", (3, self.n_axes))):
             try:
                 a = np.asarray(state.get(k, np.zeros(shape)), dtype=np.float64)
             except (TypeError, ValueError) as exc:
@@ -208,12 +265,17 @@ class HarmGuard:
         self.s_ee, self.s_ep, self.s_pp, self.weight = (arrays[k] for k in ("s_ee", "s_ep", "s_pp", "weight"))
         self.realised, self.recent = extra["realised"], extra["recent"]
         self.changes = extra["changes"].astype(np.int64)
+        pending = extra["pending"]
+        if not ((pending[2] >= 0) & (pending[2] < self.block) & (pending[2] == np.floor(pending[2]))).all():
+            raise StateError(f"guard state pending: its counts must be whole numbers below guard_block "
+                             f"({self.block}), got {state['pending']!r:.80}")
+        self.block_sums, self.pending = extra["block_sums"], pending
         self.refresh()
 
     def copy(self) -> "HarmGuard":
         out = HarmGuard.__new__(HarmGuard)
         out.__dict__.update(self.__dict__)
-        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain", "recent", "changes", "realised"):
+        for k in ("s_ee", "s_ep", "s_pp", "weight", "gain", "recent", "changes", "realised", "block_sums", "pending"):
             setattr(out, k, getattr(self, k).copy())
         out.gain_list = list(self.gain_list)
         return out

@@ -21,6 +21,7 @@ SSL_LIKE: dict[str, Any] = {
     "n_axes": 3, "use_acc": True, "input_bounds": [2.0, 2.0, 10.0, 3.0, 3.0, 50.0],
     "output_bounds": [1.0, 1.0, 5.0], "error_clip": [1.0, 1.0, 5.0], "k": 1.0, "min_samples": 40,
     "guard": True, "guard_window": 60.0, "guard_z": 2.0, "residual_lam": 0.995, "label_filter": 1.5,
+    "guard_block": 10,
 }
 LWPR_PARAMS = {"init_D": 50.0, "w_gen": 0.1, "init_alpha": 250.0, "meta": True, "final_lambda": 0.9999}
 
@@ -34,6 +35,9 @@ VARIANTS = {
     "label_unfiltered": {"label_filter": 1.0},
     "label_filtered_guard_lagged": {"label_filter": 2.5, "guard_response": 3.0},
     "guard_per_axis_from_the_start": {"guard_joint_ramp": False},
+    # the guard's standard errors per sample (before guard_block), and from blocks of another size
+    "guard_per_sample": {"guard_block": 1},
+    "guard_blocks_of_4_lagged_no_zero_rule": {"guard_block": 4, "guard_response": 3.0, "zero_if_v_des_zero": False},
 }
 
 

@@ -295,3 +295,59 @@ def test_axes_ramp_in_together_for_one_window_then_per_axis() -> None:
     assert all(g[0] == g[1] for g in ramp)
     assert max(g[0] for g in per_axis[200:499]) > 0.5 > max(g[0] for g in ramp)  # held back, then not
     assert joint[-1][0] > 0.8 and joint[-1][0] > joint[-1][1] + 0.3, joint[-1]
+
+
+def _noisy_heading_axis(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """An axis measured from a noisy pose: e0 = the model's error along a smooth path plus the
+    pose noise differentiated (what successive poses give), and a model that predicts the error
+    away. Per sample the noise is about 30 × the error; in the mean of ten, about 3 ×."""
+    rng = np.random.default_rng(seed)
+    t = 0.01 * np.arange(n)
+    err = 0.1 * np.sin(0.8 * t) + 0.05
+    pose_noise = rng.normal(0.0, 0.02, n + 1)
+    e0 = err + (pose_noise[1:] - pose_noise[:-1]) / 0.01
+    return e0[:, None], -err[:, None]
+
+
+def test_blocks_let_the_gain_open_on_an_axis_whose_noise_is_a_differentiated_pose() -> None:
+    e0, p = _noisy_heading_axis(8000, seed=3)
+    per_sample, in_blocks = HarmGuard(1, window=4000), HarmGuard(1, window=4000, block=10)
+    _feed(per_sample, e0, p)
+    _feed(in_blocks, e0, p)
+    assert per_sample.gain[0] < 0.2, per_sample.gain  # the noise hides the help
+    assert in_blocks.gain[0] > 0.8, in_blocks.gain
+
+
+def test_blocks_still_shut_the_gain_for_a_model_that_harms() -> None:
+    e0, p = _noisy_heading_axis(8000, seed=4)
+    g = HarmGuard(1, window=4000, block=10)
+    _feed(g, e0, -p)  # the wrong sign: it doubles the error
+    assert g.gain[0] == 0.0
+
+
+def test_a_block_is_gathered_over_active_samples_only_and_round_trips() -> None:
+    g = HarmGuard(2, window=200, block=4)
+    on, off = np.ones(2, dtype=bool), np.zeros(2, dtype=bool)
+    for k in range(3):
+        g.observe(np.full(2, 0.5), np.full(2, -0.5), on)
+        g.observe(np.full(2, 9.0), np.full(2, 9.0), off)  # a stop: not gathered
+    assert g.pending[2].tolist() == [3.0, 3.0] and not g.block_sums.any()
+    assert 2.9 < g.weight[0] < 3.0  # the samples' own sums go on per sample
+    state = msgpack.unpackb(msgpack.packb(g.get_state()))
+    h = HarmGuard(2, window=200, block=4)
+    h.set_state(state)
+    for guard in (g, h):
+        guard.observe(np.full(2, 0.5), np.full(2, -0.5), on)  # the fourth: the block's mean goes in
+    assert g.block_sums[[3, 7]].tolist() == h.block_sums[[3, 7]].tolist() == [[4.0, 4.0]] * 2
+    assert g.block_sums[1].tolist() == [4 * -0.25] * 2 and not g.pending.any() and not h.pending.any()
+    assert g.get_state() == h.get_state()
+    old = {k: v for k, v in state.items() if k not in ("pending", "block_sums")}  # a state from before blocks
+    h.set_state(old)
+    assert not h.pending.any() and not h.block_sums.any()
+    with pytest.raises(StateError, match="pending"):
+        h.set_state({**state, "pending": [[0.0, 0.0], [0.0, 0.0], [4.0, 4.0]]})  # a full block never waits
+    with pytest.raises(ConfigError, match="guard_block"):
+        HarmGuard(2, window=200, block=0)
+    with pytest.raises(ConfigError, match="guard_block"):
+        CompensatorSettings(guard_block=2.5)
+    assert CompensatorSettings.from_recorded({}).guard_block == 1  # old logs replay per sample
