@@ -709,4 +709,5 @@ class _CompiledSteps:
         if g is not None:
             g.coupled = coupled
             g.gain_list = g.gain.tolist()
+            g.block_sums_changed()  # the kernel may have advanced them in place
         return LearnResult(lab, err, True, False)

@@ -118,6 +118,8 @@ class HarmGuard:
         """block > 1: the four sums over block means, whole window (rows 0–3) and recent (rows 4–7)"""
         self.pending = np.zeros((3, n))
         """the block being gathered (block > 1): sums of e0 and p, and its sample count, per axis"""
+        self._block_estimates: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
+        """the standard errors and evidence of the block sums (whole, recent), until they change"""
         self.gain = np.zeros(n)
         self.gain_list: list[float] = [0.0] * n
         """the same gains as Python floats, for the predict hot path"""
@@ -152,10 +154,16 @@ class HarmGuard:
     def _gather(self, e0: np.ndarray, p: np.ndarray, active: np.ndarray) -> None:
         """Add an active sample to the block; a full block's means go into the block sums."""
         q = self.pending
-        # an inactive axis's block is left as it is (not even + 0.0, which would turn a -0.0 sum)
-        q[0] = np.where(active, q[0] + e0, q[0])
-        q[1] = np.where(active, q[1] + p, q[1])
-        q[2] = np.where(active, q[2] + 1.0, q[2])
+        if active.all():  # the compensator's case: every axis counts, or none
+            q[0] += e0
+            q[1] += p
+            q[2] += 1.0
+        elif not active.any():
+            return
+        else:  # an inactive axis's block is left as it is (not even + 0.0, which would turn a -0.0 sum)
+            q[0] = np.where(active, q[0] + e0, q[0])
+            q[1] = np.where(active, q[1] + p, q[1])
+            q[2] = np.where(active, q[2] + 1.0, q[2])
         full = q[2] >= self.block
         if not full.any():
             return
@@ -167,22 +175,33 @@ class HarmGuard:
         bs[:4] = np.where(full, self.beta_block, 1.0) * bs[:4] + sums
         bs[4:] = np.where(full, self.beta_recent_block, 1.0) * bs[4:] + sums
         q[:, full] = 0.0
+        self._block_estimates = None
+
+    def block_sums_changed(self) -> None:
+        """Forget the block sums' estimates: for code that changes ``block_sums`` in place (the
+        compensator's compiled step)."""
+        self._block_estimates = None
 
     def _whole(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self._window((self.s_ee, self.s_ep, self.s_pp, self.weight), self.block_sums[:4])
+        return self._window((self.s_ee, self.s_ep, self.s_pp, self.weight), 0)
 
     def _recent(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self._window(tuple(self.recent), self.block_sums[4:])
+        return self._window(tuple(self.recent), 1)
 
-    def _window(self, sums: tuple[np.ndarray, ...], block_sums: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(g*, its standard error, evidence) of one window: with blocks, g* from the samples and
-        the standard error from the block means, evidence where both have it."""
-        g_star, se, ok = _estimate(*sums, self.correlation)
-        if self.block > 1:
-            _, se, ok_blocks = _estimate(*block_sums, self.correlation)
-            ok = ok & ok_blocks
-        return g_star, se, ok
+    def _window(self, sums: tuple[np.ndarray, ...], which: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(g*, its standard error, evidence) of one window (0: whole, 1: recent): with blocks, g*
+        from the samples and the standard error from the block means, evidence where both have it."""
+        if self.block == 1:
+            return _estimate(*sums, self.correlation)
+        _s_ee, s_ep, s_pp, weight = sums
+        g_star = -s_ep / np.maximum(s_pp, 1e-300)  # as _estimate, without the samples' standard error
+        ok = (s_pp > 0.0) & (weight - 2.0 * self.correlation > 0.0)
+        if self._block_estimates is None:  # they change once per block
+            bs = self.block_sums
+            c = self.correlation
+            self._block_estimates = (_estimate(*bs[:4], c)[1:], _estimate(*bs[4:], c)[1:])
+        se, ok_blocks = self._block_estimates[which]
+        return g_star, se, ok & ok_blocks
 
     def _drop_changed(self, whole: tuple[np.ndarray, ...], recent: tuple[np.ndarray, ...]) -> bool:
         """Where the recent window's g* differs from the whole window's by more than CHANGE_Z
@@ -198,6 +217,7 @@ class HarmGuard:
             self.recent, (self.s_ee, self.s_ep, self.s_pp, self.weight)))
         if self.block > 1:
             self.block_sums[:4] = np.where(changed, self.block_sums[4:], self.block_sums[:4])
+            self._block_estimates = None
         return True
 
     def settle(self) -> None:
@@ -270,6 +290,7 @@ class HarmGuard:
             raise StateError(f"guard state pending: its counts must be whole numbers below guard_block "
                              f"({self.block}), got {state['pending']!r:.80}")
         self.block_sums, self.pending = extra["block_sums"], pending
+        self._block_estimates = None
         self.refresh()
 
     def copy(self) -> "HarmGuard":
