@@ -163,6 +163,9 @@ class CompensatorSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a finite number, got {v!r}")
+        if self.guard_block > self.guard_window:
+            raise ConfigError(f"guard_block ({self.guard_block}) must not exceed guard_window ({self.guard_window!r}): "
+                              f"the guard's standard errors are taken over blocks within the window")
         if self.guard_window < GUARD_WINDOW_MIN or self.guard_z < 0:
             raise ConfigError(f"guard_window must be >= {GUARD_WINDOW_MIN:g} samples (the guard needs more than two "
                               f"independent samples' worth of evidence) and guard_z >= 0, got "

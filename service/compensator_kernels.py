@@ -157,27 +157,29 @@ def _estimate(s_ee, s_ep, s_pp, weight, corr):
 
 
 @njit(cache=True, nogil=True)
-def _window(s_ee, s_ep, s_pp, weight, blocks, row, i, use_blocks, corr):
+def _window(s_ee, s_ep, s_pp, weight, blocks, row, i, use_blocks, corr, block_corr):
     """HarmGuard._window for one axis: g* from the samples' sums; with blocks, the standard error
-    from the block sums (rows row..row+3 of blocks), evidence where both have it."""
+    from the block sums (rows row..row+3 of blocks, a block at least one independent sample),
+    evidence where both have it."""
     g_star, se, ok = _estimate(s_ee, s_ep, s_pp, weight, corr)
     if use_blocks:
-        _g, se, ok_blocks = _estimate(blocks[row, i], blocks[row + 1, i], blocks[row + 2, i], blocks[row + 3, i], corr)
+        _g, se, ok_blocks = _estimate(blocks[row, i], blocks[row + 1, i], blocks[row + 2, i], blocks[row + 3, i],
+                                      block_corr)
         ok = ok and ok_blocks
     return g_star, se, ok
 
 
 @njit(cache=True, nogil=True)
-def refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, z, recent_z, corr, gain):
+def refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, z, recent_z, corr, block_corr, gain):
     """HarmGuard._set_gain from both windows' estimates, element by element."""
     for i in range(s_ee.shape[0]):
-        g_star, se, ok = _window(s_ee[i], s_ep[i], s_pp[i], weight[i], blocks, 0, i, use_blocks, corr)
+        g_star, se, ok = _window(s_ee[i], s_ep[i], s_pp[i], weight[i], blocks, 0, i, use_blocks, corr, block_corr)
         g = _clip_scalar_bounds(_np_min(g_star, 2.0 * (g_star - z * se)), 0.0, 1.0)
         if not ok or not math.isfinite(g):
             g = 0.0
         if recent_z > 0.0:
             r_star, r_se, r_ok = _window(recent[0, i], recent[1, i], recent[2, i], recent[3, i], blocks, 4, i,
-                                         use_blocks, corr)
+                                         use_blocks, corr, block_corr)
             r = _clip_scalar_bounds(_np_min(r_star, 2.0 * (r_star - recent_z * r_se)), 0.0, 1.0)
             if not math.isfinite(r):
                 r = 0.0
@@ -187,13 +189,14 @@ def refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, z, recent
 
 
 @njit(cache=True, nogil=True)
-def detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, changes, change_z, corr):
+def detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, use_blocks, changes, change_z, corr, block_corr):
     """HarmGuard._drop_changed, element by element: an axis whose recent g* left the window's
     keeps only the recent evidence."""
     for i in range(s_ee.shape[0]):
-        g_all, se_all, ok_all = _window(s_ee[i], s_ep[i], s_pp[i], weight[i], blocks, 0, i, use_blocks, corr)
+        g_all, se_all, ok_all = _window(s_ee[i], s_ep[i], s_pp[i], weight[i], blocks, 0, i, use_blocks, corr,
+                                        block_corr)
         g_new, se_new, ok_new = _window(recent[0, i], recent[1, i], recent[2, i], recent[3, i], blocks, 4, i,
-                                        use_blocks, corr)
+                                        use_blocks, corr, block_corr)
         if ok_all and ok_new and abs(g_new - g_all) > change_z * np.hypot(se_all, se_new):
             changes[i] += 1
             s_ee[i], s_ep[i], s_pp[i], weight[i] = recent[0, i], recent[1, i], recent[2, i], recent[3, i]
@@ -340,9 +343,11 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
                     pending[0, i] = 0.0
                     pending[1, i] = 0.0
                     pending[2, i] = 0.0
+        block_corr = corr if corr >= block else block  # HarmGuard.block_correlation
         if change_z > 0.0:
-            detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, changes, change_z, corr)
-        refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, z, cp[CP_RECENT_Z], corr, gain)
+            detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, changes, change_z, corr, block_corr)
+        refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, z, cp[CP_RECENT_Z], corr, block_corr,
+                     gain)
         if coupled != 0.0:  # HarmGuard._set_gain: every axis the smallest gain
             m = gain[0]
             for i in range(1, n):

@@ -31,8 +31,9 @@ Samples are correlated in time (a 100 Hz stream of a smooth motion), so the
 standard error counts ``correlation`` consecutive samples as one, and the gain stays 0 until the
 window holds more than two such independent samples.
 
-With ``block`` > 1 the standard errors come from the means of ``block`` consecutive (active)
-samples instead (g* still from every sample). A velocity measured from successive poses carries
+With ``block`` > 1 the standard errors come from the means of ``block`` consecutive active
+samples instead (g* still from every sample; with the zero rule a block can span a stop), each
+block counted as at least one independent sample. A velocity measured from successive poses carries
 the poses' noise differentiated: the noise of consecutive samples cancels in their mean (the mean
 of ten holds the pose noise over ten periods, not over one), while the model's error, smooth
 along the path, stays. Per sample that noise counts in full, and on an axis measured from a noisy
@@ -94,6 +95,9 @@ class HarmGuard:
         self.correlation = float(correlation)
         self.beta_recent = 1.0 - 1.0 / max(float(window) * RECENT_FRACTION, 2.0 * self.correlation + 1.0)
         self.block = block
+        # in the block sums a block is one independent sample at least (a block longer than
+        # `correlation` is still one: its mean has one value)
+        self.block_correlation = max(self.correlation, float(block))
         # the windows' decay over one block (a block advances the sums once, by `block` samples)
         self.beta_block = self.beta ** block
         self.beta_recent_block = self.beta_recent ** block
@@ -172,8 +176,9 @@ class HarmGuard:
         on = full * n
         sums = on * np.array([e0 * e0, e0 * p, p * p, np.ones_like(p)])
         bs = self.block_sums
-        bs[:4] = np.where(full, self.beta_block, 1.0) * bs[:4] + sums
-        bs[4:] = np.where(full, self.beta_recent_block, 1.0) * bs[4:] + sums
+        # an axis whose block is not full is left as it is (not even + 0.0)
+        bs[:4] = np.where(full, self.beta_block * bs[:4] + sums, bs[:4])
+        bs[4:] = np.where(full, self.beta_recent_block * bs[4:] + sums, bs[4:])
         q[:, full] = 0.0
         self._block_estimates = None
 
@@ -198,7 +203,7 @@ class HarmGuard:
         ok = (s_pp > 0.0) & (weight - 2.0 * self.correlation > 0.0)
         if self._block_estimates is None:  # they change once per block
             bs = self.block_sums
-            c = self.correlation
+            c = self.block_correlation
             self._block_estimates = (_estimate(*bs[:4], c)[1:], _estimate(*bs[4:], c)[1:])
         se, ok_blocks = self._block_estimates[which]
         return g_star, se, ok & ok_blocks
@@ -282,13 +287,15 @@ class HarmGuard:
             if a.shape != shape or not np.isfinite(a).all():
                 raise StateError(f"guard state {k} must be {shape} finite numbers, got {state[k]!r:.80}")
             extra[k] = a
+        pending = extra["pending"]
+        counts = pending[2]
+        if not (((counts >= 0) & (counts < self.block) & (counts == np.floor(counts))).all()
+                and not pending[:2, counts == 0].any()):
+            raise StateError(f"guard state pending: its counts must be whole numbers below guard_block "
+                             f"({self.block}), with empty sums where 0, got {state['pending']!r:.80}")
         self.s_ee, self.s_ep, self.s_pp, self.weight = (arrays[k] for k in ("s_ee", "s_ep", "s_pp", "weight"))
         self.realised, self.recent = extra["realised"], extra["recent"]
         self.changes = extra["changes"].astype(np.int64)
-        pending = extra["pending"]
-        if not ((pending[2] >= 0) & (pending[2] < self.block) & (pending[2] == np.floor(pending[2]))).all():
-            raise StateError(f"guard state pending: its counts must be whole numbers below guard_block "
-                             f"({self.block}), got {state['pending']!r:.80}")
         self.block_sums, self.pending = extra["block_sums"], pending
         self._block_estimates = None
         self.refresh()

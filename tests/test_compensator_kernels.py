@@ -31,6 +31,8 @@ VARIANTS = {
     "guard_only_no_zero_rule": {"residual_lam": 0.0, "zero_if_v_des_zero": False, "k": [0.5, 1.0, 1.5]},
     # the guard's lagged response and a change test sensitive enough to fire on this stream
     "guard_lagged_and_changing": {"guard_response": 4.0, "guard_change_z": 1.0, "guard_window": 400.0},
+    "guard_lagged_and_changing_per_sample": {"guard_response": 4.0, "guard_change_z": 1.0, "guard_window": 400.0,
+                                             "guard_block": 1},
     # the label unfiltered (the presets filter it), and a stronger filter with the guard's own lag on top
     "label_unfiltered": {"label_filter": 1.0},
     "label_filtered_guard_lagged": {"label_filter": 2.5, "guard_response": 3.0},
@@ -39,6 +41,9 @@ VARIANTS = {
     "guard_per_sample": {"guard_block": 1},
     "guard_blocks_of_4_lagged_no_zero_rule": {"guard_block": 4, "guard_response": 3.0, "zero_if_v_des_zero": False},
 }
+
+CHANGING = {"guard_lagged_and_changing", "guard_lagged_and_changing_per_sample"}
+"""the variants whose stream changes at sample 700, with a change test that fires on it"""
 
 
 def pair(**overrides: Any) -> tuple[Compensator, Compensator]:
@@ -91,7 +96,7 @@ def state_bytes(comp: Compensator) -> bytes:
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
     compiled, python = pair(**VARIANTS[variant])
-    changing = variant == "guard_lagged_and_changing"
+    changing = variant in CHANGING
     for i, (state, dv, vm) in enumerate(stream(1300, seed=len(variant), change_at=700 if changing else None)):
         if changing and i == 700:  # both guards' recent window: no gain where the whole window had one
             for comp in (compiled, python):
@@ -108,7 +113,7 @@ def test_compiled_steps_match_the_python_path_bit_for_bit(variant: str) -> None:
             (bits(rb.label), bits(rb.error), rb.learned, rb.restored), i
         assert compiled.guard is None or compiled.guard.gain_list == python.guard.gain_list
     assert compiled.trained and compiled.learner.model_size > 3
-    if variant == "guard_lagged_and_changing":
+    if changing:
         assert compiled.guard.changes.sum() > 0  # the change test fired (and agreed)
     if compiled.settings.label_filter > 1.0:  # the filter ran on both paths (and agreed)
         assert np.abs(compiled._dv_filtered).sum() > 0 and bits(compiled._dv_filtered) == bits(python._dv_filtered)

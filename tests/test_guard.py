@@ -351,3 +351,35 @@ def test_a_block_is_gathered_over_active_samples_only_and_round_trips() -> None:
     with pytest.raises(ConfigError, match="guard_block"):
         CompensatorSettings(guard_block=2.5)
     assert CompensatorSettings.from_recorded({}).guard_block == 1  # old logs replay per sample
+
+
+@pytest.mark.parametrize("block", [10, 25, 100])
+def test_a_useless_model_gets_no_gain_whatever_the_block(block: int) -> None:
+    """A block is one independent sample at least: counted as `correlation` samples' worth, a
+    block longer than that would vouch for a model after one block (its own fit is exact)."""
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        g = HarmGuard(1, window=500, block=block)
+        highest = 0.0
+        for e0, p in zip(rng.normal(0.0, 0.3, (1500, 1)), rng.normal(0.0, 0.3, (1500, 1))):
+            g.observe(e0, p, np.ones(1, dtype=bool))
+            highest = max(highest, float(g.gain[0]))
+        assert highest <= 0.05, (seed, highest)
+
+
+def test_set_state_forgets_the_block_estimates_it_had() -> None:
+    e0, p = _noisy_heading_axis(3000, seed=5)
+    g = HarmGuard(1, window=1000, block=10)
+    _feed(g, e0[:1000], p[:1000])
+    early = msgpack.unpackb(msgpack.packb(g.get_state()))
+    _feed(g, e0[1000:], p[1000:])
+    fresh = HarmGuard(1, window=1000, block=10)
+    for guard in (g, fresh):
+        guard.set_state(early)
+        _feed(guard, e0[1000:1005], p[1000:1005])  # within the block: the estimates are the restored ones
+    assert g.gain.tolist() == fresh.gain.tolist() and g.get_state() == fresh.get_state()
+
+
+def test_guard_block_beyond_the_window_is_refused_by_the_settings() -> None:
+    with pytest.raises(ConfigError, match=r"guard_block \(600\) must not exceed guard_window \(500"):
+        CompensatorSettings(guard_window=500.0, guard_block=600)
