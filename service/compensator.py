@@ -635,7 +635,7 @@ class _CompiledSteps:
             cp[ck.CP_RESPONSE], cp[ck.CP_CHANGE_Z], cp[ck.CP_BETA_RECENT] = g.response, g.change_z, g.beta_recent
             cp[ck.CP_RECENT_Z] = g.recent_z
             cp[ck.CP_BLOCK], cp[ck.CP_BETA_BLOCK] = g.block, g.beta_block
-            cp[ck.CP_BETA_RECENT_BLOCK] = g.beta_recent_block
+            cp[ck.CP_BETA_RECENT_BLOCK], cp[ck.CP_BLOCK_CORRELATION] = g.beta_recent_block, g.block_correlation
         cp[ck.CP_LABEL_FILTER] = s.label_filter
         cp[o_ib:o_ob] = comp._in_bounds
         cp[o_ob:o_ec] = comp._out_bounds

@@ -25,8 +25,9 @@ from ffcomp.service.learners import rls as R
 
 # cp: the compensator's constants for one call (built when its model last changed)
 (CP_N_AXES, CP_ZERO_RULE, CP_GUARD, CP_RESIDUAL, CP_BETA, CP_Z, CP_CORRELATION, CP_RESPONSE, CP_CHANGE_Z,
- CP_BETA_RECENT, CP_RECENT_Z, CP_LABEL_FILTER, CP_BLOCK, CP_BETA_BLOCK, CP_BETA_RECENT_BLOCK) = range(15)
-CP_SCALARS = 15
+ CP_BETA_RECENT, CP_RECENT_Z, CP_LABEL_FILTER, CP_BLOCK, CP_BETA_BLOCK, CP_BETA_RECENT_BLOCK,
+ CP_BLOCK_CORRELATION) = range(16)
+CP_SCALARS = 16
 _ERR_STAT_MAX = 1e150
 
 
@@ -343,7 +344,7 @@ def learn_step(st, dva, vm, data, ist, fp, ws, rM, rW, rrng, rpar, rL, rscr, cp,
                     pending[0, i] = 0.0
                     pending[1, i] = 0.0
                     pending[2, i] = 0.0
-        block_corr = corr if corr >= block else block  # HarmGuard.block_correlation
+        block_corr = cp[CP_BLOCK_CORRELATION]
         if change_z > 0.0:
             detect_change(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, changes, change_z, corr, block_corr)
         refresh_gain(s_ee, s_ep, s_pp, weight, recent, blocks, block > 1.0, z, cp[CP_RECENT_Z], corr, block_corr,

@@ -198,9 +198,7 @@ class HarmGuard:
         from the samples and the standard error from the block means, evidence where both have it."""
         if self.block == 1:
             return _estimate(*sums, self.correlation)
-        _s_ee, s_ep, s_pp, weight = sums
-        g_star = -s_ep / np.maximum(s_pp, 1e-300)  # as _estimate, without the samples' standard error
-        ok = (s_pp > 0.0) & (weight - 2.0 * self.correlation > 0.0)
+        g_star, _, ok = _estimate(*sums, self.correlation)
         if self._block_estimates is None:  # they change once per block
             bs = self.block_sums
             c = self.block_correlation
