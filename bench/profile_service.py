@@ -64,13 +64,14 @@ def summarise(raw: str, top: int = 18) -> dict[str, Any]:
             "inclusive_pct": share(inclusive)}
 
 
-def run(seconds: float, batch: bool, gil: bool, rate: int, raw_out: str | None = None) -> dict[str, Any]:
+def run(seconds: float, batch: bool, gil: bool, rate: int, raw_out: str | None = None,
+        server_args: list[str] | None = None) -> dict[str, Any]:
     py_spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
     if not Path(py_spy).exists():
         raise SystemExit("profile_service: py-spy is not installed (pip install py-spy)")
     with tempfile.TemporaryDirectory(prefix="ffcomp-profile-") as tmp:
         fleet_file = bench.write_fleet_file(Path(tmp))
-        srv = bench.start_server(fleet_file)
+        srv = bench.start_server(fleet_file, server_args or ())
         client = None
         try:
             client = bench.open_client(srv)
@@ -118,9 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gil", action="store_true", help="sample only the thread that holds the GIL")
     p.add_argument("--rate", type=int, default=250, help="py-spy samples per second")
     p.add_argument("--json", metavar="FILE")
+    p.add_argument("--server-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for `ffcomp serve` (repeatable; e.g. --server-arg=--learning --server-arg=process)")
     p.add_argument("--raw", metavar="FILE", help="also keep py-spy's raw output (collapsed stacks, with lines)")
     args = p.parse_args(argv)
-    res = run(args.seconds, args.mode == "batch", args.gil, args.rate, args.raw)
+    res = run(args.seconds, args.mode == "batch", args.gil, args.rate, args.raw, args.server_arg)
     print_summary(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")

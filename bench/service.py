@@ -508,6 +508,13 @@ def _server_counters(client: Any, robot_ids: Sequence[str]) -> dict[str, int]:
     return out
 
 
+def _learning_pid(client: Any) -> int | None:
+    """The pid of the server's learning process (``--learning process``), None for a learning thread."""
+    stats = server_stats(client)
+    pid = ((stats or {}).get("learning") or {}).get("pid")
+    return pid if isinstance(pid, int) and Path(f"/proc/{pid}/stat").exists() else None
+
+
 def server_stats(client: Any) -> dict[str, Any] | None:
     """The server's own stats (``<prefix>/server/<id>/stats``: handler times, learning queue), if it has them."""
     from ffcomp.schemas import codec
@@ -564,9 +571,12 @@ def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration:
     _fleet_run(robots, hz, warmup, record=False, batch=batch)
     none = {"samples": 0, "dropped": 0, "unpaired": 0}
     before = _server_counters(client, ids) if counters else none
+    learning_pid = _learning_pid(client) if counters else None  # --learning process: its CPU apart
+    lcpu0 = cpu_seconds(learning_pid) if learning_pid else 0.0
     cpu0 = cpu_seconds(server_pid)
     run = _fleet_run(robots, hz, duration, record=True, batch=batch)
     cpu1 = cpu_seconds(server_pid)
+    lcpu1 = cpu_seconds(learning_pid) if learning_pid else 0.0
     after = _server_counters(client, ids) if counters else none
     tally: Tally = run["tally"]
     if rtts_out is not None:
@@ -580,6 +590,8 @@ def fleet_load(client: Any, server_pid: int, n_robots: int, hz: float, duration:
         "rtt_us_p50": pct["rtt_us_p50"], "rtt_us_p90": pct["rtt_us_p90"], "rtt_us_p99": pct["rtt_us_p99"],
         # per robot message (a predict or an observe of one robot), also in batch mode
         "server_cpu_us_per_msg": round(1e6 * (cpu1 - cpu0) / max(1, msgs), 1),
+        # the learning process's (None: learning runs in the server's process, counted above)
+        "learning_cpu_us_per_msg": round(1e6 * (lcpu1 - lcpu0) / max(1, msgs), 1) if learning_pid else None,
         "wire_msgs_per_tick": 2 if batch else 2 * n_robots,
         "server_cpu_fraction": round((cpu1 - cpu0) / run["elapsed"], 3),
         "duration_s": round(run["elapsed"], 2), "predicts": run["predicts"], "observes": run["observes"],
@@ -813,6 +825,10 @@ def print_report(res: dict[str, Any]) -> None:
           f"PSI {(m.get('pressure_cpu') or ['?'])[0]} (shared machine: timings are noisy)")
     if res.get("only"):
         _print_ab_cases(res)
+        if res.get("learning_placement"):
+            from ffcomp.bench import learning_placement
+
+            learning_placement.print_report(res["learning_placement"])
         return
     print(f"deadline {DEADLINE * 1e3:g} ms (later = timeout), wait window {WINDOW * 1e3:g} ms")
     c = res["settings"].get("contended")
@@ -898,7 +914,7 @@ def run(quick: bool, server_args: Sequence[str] = (), progress: bool = True, con
             CONTENTION = None
 
 
-ONLY = ("recording", "liveview")
+ONLY = ("recording", "liveview", "learning")
 
 
 def _run_only(case: str, quick: bool) -> dict[str, Any]:
@@ -908,7 +924,11 @@ def _run_only(case: str, quick: bool) -> dict[str, Any]:
                                         "learner": "lwpr", "min_samples": MIN_SAMPLES, "contended": None}}
     with tempfile.TemporaryDirectory(prefix="ffcomp-bench-") as tmp:
         fleet_file = write_fleet_file(Path(tmp))
-        if case == "recording":
+        if case == "learning":
+            from ffcomp.bench import learning_placement
+
+            res["learning_placement"] = learning_placement.run(fleet_file, *((1.0, 1) if quick else (40.0, 8)))
+        elif case == "recording":
             servers = start_variants(fleet_file, RECORDING_VARIANTS)
             try:
                 res["recording_overhead"] = recording_overhead(servers, *((1.0, 1) if quick else (72.0, 24)))
@@ -1039,8 +1059,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="extra argument for `ffcomp serve` (repeatable; e.g. --server-arg=--record ...)")
     p.add_argument("--contended", action="store_true",
                    help="a busy-loop process pinned to the CPU of the echo and the server (see Contention)")
-    p.add_argument("--only", choices=ONLY, help="run only this A/B case: recording on/off, or the live view "
-                   "(--foxglove with one client) on/off")
+    p.add_argument("--only", choices=ONLY, help="run only this A/B case: recording on/off, the live view "
+                   "(--foxglove with one client) on/off, or learning in a thread / a process of its own "
+                   "(with the echo)")
     args = p.parse_args(argv)
     res = run(args.quick, args.server_arg, contended=args.contended, only=args.only)
     print_report(res)

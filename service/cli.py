@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shards", type=int, metavar="N",
                    help="run N server processes that share the fleet behind a router on the Zenoh endpoints "
                    "(service/shards.py); each gets the server id <server-id or host>-<k> and <data>/shard-<k>")
+    p.add_argument("--learning", choices=("thread", "process"),
+                   help="where the learning worker runs (overrides the fleet's server.learning): a thread of "
+                   "the server, or a process of its own, so that predicts never wait for learning")
     p.add_argument("--check-config", action="store_true", help="load the fleet file, print it as JSON and exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--background-nice", type=int, default=0, metavar="N",
@@ -66,6 +69,10 @@ def serve_main(argv: list[str]) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"ffcomp serve: {exc}", file=sys.stderr)
         return 2
+    if args.learning is not None:
+        import dataclasses
+
+        fleet = dataclasses.replace(fleet, server=dataclasses.replace(fleet.server, learning=args.learning))
     if args.check_config:
         import json
 
@@ -152,6 +159,8 @@ def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, per
         server = Server(fleet, zconf, prefix=args.prefix, server_id=server_id,
                         recorder=recorder, snapshot_hook=persist.snapshot_hook)
         persist.attach(server)  # restore models (snapshots + logs), hooks, periodic snapshots
+        if hasattr(server.worker, "niceness"):  # a learning process: niced as a whole, from its start
+            server.worker.niceness = args.background_nice
         # Everything that exists once the server is up (modules, compiled kernels, restored models)
         # lives as long as the process: out of the cyclic collector's reach, a full collection no
         # longer walks it (its full collections stalled predicts past the client's timeout at the

@@ -282,6 +282,17 @@ class Compensator:
             out._steps = self._steps.copy()
         return out
 
+    def __getstate__(self) -> dict[str, Any]:
+        """For pickle (the learning process hands published models over a private socket,
+        service/learning_process.py): everything but the compiled steps, which hold a module."""
+        d = self.__dict__.copy()
+        d["_steps"] = None
+        return d
+
+    def __setstate__(self, d: dict[str, Any]) -> None:
+        self.__dict__.update(d)
+        self._steps = _CompiledSteps.for_compensator(self)
+
     def _model(self, x: np.ndarray) -> np.ndarray:
         """The model's normalised prediction: the learner plus the residual."""
         y = self.learner.predict(x)

@@ -13,6 +13,9 @@
                                    # this long makes room for a new one (the longest silent first)
     new_robots_per_s = 50.0        # new robot ids admitted per second over all senders (0: no limit)
     new_robots_burst = 200         # ... and at most this many at once
+    learning = "thread"            # where the learning worker runs: "thread" (in the server's process)
+                                   # or "process" (a child process of its own: predicts never share
+                                   # the interpreter lock with learning; service/learning_process.py)
 
     [classes.ssl]
     preset = "ssl_omni"            # optional: start from a shipped preset (service/presets/*.toml)
@@ -65,7 +68,8 @@ no robot reaches it, and 1e154 or more overflows the squared error statistics to
 
 _CLASS_KEYS = ("preset", "learner", "tau", "tau_auto", "tolerance", "history", "params", "settings")
 _SERVER_KEYS = ("queue_size", "publish_interval", "publish_budget", "summary_interval", "summary_budget", "max_robots",
-                "evict_idle_s", "new_robots_per_s", "new_robots_burst")
+                "evict_idle_s", "new_robots_per_s", "new_robots_burst", "learning")
+LEARNING_MODES = ("thread", "process")
 _TOP_KEYS = ("server", "classes", "robots")
 _ROBOTS_KEYS = ("default", "patterns", "admit")
 ADMIT = ("any", "listed")
@@ -82,6 +86,7 @@ class ServerSettings:
     evict_idle_s: float = 30.0
     new_robots_per_s: float = 50.0
     new_robots_burst: int = 200
+    learning: str = "thread"
 
 
 @dataclass(frozen=True)
@@ -308,7 +313,14 @@ def _server(t: dict[str, Any]) -> ServerSettings:
         evict_idle_s=_number(t.get("evict_idle_s", d.evict_idle_s), "server.evict_idle_s", minimum=0.0),
         new_robots_per_s=_number(t.get("new_robots_per_s", d.new_robots_per_s), "server.new_robots_per_s", minimum=0.0),
         new_robots_burst=_integer(t.get("new_robots_burst", d.new_robots_burst), "server.new_robots_burst", minimum=1),
+        learning=_choice(t.get("learning", d.learning), "server.learning", LEARNING_MODES),
     )
+
+
+def _choice(v: Any, path: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(v, str) or v not in choices:
+        raise ConfigError(f"{path} must be one of {', '.join(repr(c) for c in choices)}, got {v!r:.60}")
+    return v
 
 
 # ----------------------------------------------------------------------------- helpers

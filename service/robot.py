@@ -50,6 +50,10 @@ class PublishedModel:
     fleet_json: bytes
     """fleet_entry as JSON: a listing joins these, so it costs no learner work on the query path"""
 
+    def predict_lists(self, state: np.ndarray) -> tuple[list[float], list[float], bool]:
+        """What predict answers with this model (Compensator.predict_lists)."""
+        return self.comp.predict_lists(state)
+
 
 def private_copy(comp: Compensator) -> Compensator:
     """A copy that shares nothing mutable with ``comp`` (Compensator.copy)."""
@@ -106,6 +110,10 @@ class RobotSlot:
         self._learner_summary: dict[str, Any] = {}
         self._summary_time = -1e9
         self.published: PublishedModel = self._snapshot()
+        self.serving: Any = self.published
+        """what predict reads: the published model, or (learning in another process) the newer of it
+        and the latest predict image (service/predict_image.py); n, model_size, frozen, version,
+        predict_lists(state)"""
 
     @property
     def history(self) -> CommandHistory:
@@ -147,6 +155,7 @@ class RobotSlot:
         """Worker only: replace the published model by a fresh copy of the working one."""
         pub = self._snapshot()
         self.published = pub  # the one reference swap readers see
+        self.serving = pub
         self.dirty = False
         self.last_publish = time.monotonic()
         return pub
@@ -168,9 +177,18 @@ class RobotSlot:
             **_guard_fields(comp),
         }
 
-    def info_message(self) -> dict[str, Any]:
+    def pairing_report(self) -> dict[str, Any]:
+        """The pairer's side of info: the delay estimate, the pairing counts, paired and unpaired."""
+        p = self.pairer
+        return {"delay": jsonable(p.summary()), "pairing": {**p.counts.as_dict(), "held": p.held, "waiting_tau": p.deferred},
+                "paired": self.counters.paired, "unpaired": self.counters.unpaired}
+
+    def info_message(self, pairing: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The AdminInfo of the published model; ``pairing`` is the pairing_report of the robot's
+        learning side (None: this slot's own pairer learns)."""
         pub = self.published
         s = pub.comp.summary()
+        report = self.pairing_report() if pairing is None else pairing
         return {
             "v": 1, "robot": self.robot, "class": self.cls.name, "learner": self.cls.learner,
             "params": jsonable(pub.comp.learner.params), "settings": pub.comp.settings.to_dict(),
@@ -179,8 +197,7 @@ class RobotSlot:
             "error_rms": finite_floats(s["error_rms"]), "counters": self.counters.as_dict(),
             "learner_summary": jsonable(s["learner"]),
             **_guard_fields(pub.comp),
-            "delay": jsonable(self.pairer.summary()),
-            "pairing": {**self.pairer.counts.as_dict(), "held": self.pairer.held, "waiting_tau": self.pairer.deferred},
+            "delay": report["delay"], "pairing": report["pairing"],
         }
 
     def fleet_entry(self) -> dict[str, Any]:
@@ -321,6 +338,10 @@ class Fleet:
         self._rate = _Rate(srv.new_robots_per_s, srv.new_robots_burst, clock())
         self.evicted = 0
         self.on_evict: Callable[[RobotSlot], None] | None = None  # called with the lock held: keep it short
+        # A learning process mirrors the robot set (service/learning_process.py): told of every model
+        # put in place and every robot dropped, in the order they happen (called with the lock held)
+        self.on_install: Callable[[RobotSlot], None] | None = None
+        self.on_remove: Callable[[str], None] | None = None
 
     def get(self, robot: str) -> RobotSlot | None:
         return self._robots.get(robot)
@@ -358,8 +379,13 @@ class Fleet:
                 self.evicted += 1
             robots[robot] = slot
             self._robots = robots
-            if victim is not None and self.on_evict is not None:
-                self.on_evict(victim)
+            if self.on_install is not None:
+                self.on_install(slot)
+            if victim is not None:
+                if self.on_remove is not None:
+                    self.on_remove(victim.robot)
+                if self.on_evict is not None:
+                    self.on_evict(victim)
             return slot, True
 
     def _evictable(self, now: float) -> RobotSlot | None:
@@ -388,7 +414,16 @@ class Fleet:
             robots = dict(self._robots)
             robots[robot] = slot
             self._robots = robots
+            if self.on_install is not None:
+                self.on_install(slot)
             return slot
+
+    def mirror(self, on_install: Callable[[RobotSlot], None], on_remove: Callable[[str], None]) -> list[RobotSlot]:
+        """The robots held now, and from now on every model put in place and every robot dropped
+        told to the callbacks (atomically: none is missed, none told twice)."""
+        with self._lock:
+            self.on_install, self.on_remove = on_install, on_remove
+            return list(self._robots.values())
 
     def remove(self, robot: str) -> RobotSlot | None:
         """Forget ``robot`` (another server owns it now); the removed slot, or None."""
@@ -396,6 +431,8 @@ class Fleet:
             robots = dict(self._robots)
             slot = robots.pop(robot, None)
             self._robots = robots
+            if slot is not None and self.on_remove is not None:
+                self.on_remove(robot)
             return slot
 
     def slots(self) -> list[RobotSlot]:

@@ -26,6 +26,7 @@ from ffcomp.schemas.codec import (check_observe_item, check_predict_request_item
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.config import FleetConfig
 from ffcomp.service.hooks import NullRecorder, Recorder, SnapshotHook
+from ffcomp.service.learning_process import LearningProcess
 from ffcomp.service.ownership import Ownership
 from ffcomp.service.robot import Fleet, RobotSlot, check_observe, jsonable, state_from
 from ffcomp.service.timing import GcPauses, Tally
@@ -94,10 +95,11 @@ class Server:
         self.fleet = Fleet(fleet)
         self.fleet.on_evict = self._evicted
         srv = fleet.server
-        self.worker = LearningWorker(capacity=srv.queue_size, publish_interval=srv.publish_interval,
-                                     publish_budget=srv.publish_budget, summary_budget=srv.summary_budget,
-                                     summary_interval=srv.summary_interval, recorder=self.recorder,
-                                     slots=self.fleet.slots)
+        worker = dict(capacity=srv.queue_size, publish_interval=srv.publish_interval, publish_budget=srv.publish_budget,
+                      summary_budget=srv.summary_budget, summary_interval=srv.summary_interval, recorder=self.recorder)
+        self.worker: LearningWorker | LearningProcess = (
+            LearningProcess(fleet=self.fleet, **worker) if srv.learning == "process"
+            else LearningWorker(slots=self.fleet.slots, **worker))
         self.predict_time = Tally()  # wall time in the handler (includes waiting for the GIL / CPU)
         self.predict_cpu = Tally()  # CPU time of the handler thread: robust on a busy machine
         self.observe_time = Tally()
@@ -311,8 +313,8 @@ class Server:
             slot = self._robot(robot)
         else:
             state = slot.state_from(req)
-        pub = slot.published  # one read: an immutable, complete model
-        delta_v, v_cmd, compensating = pub.comp.predict_lists(state)
+        pub = slot.serving  # one read: an immutable, complete model (or its predict image)
+        delta_v, v_cmd, compensating = pub.predict_lists(state)
         reply = encode_predict_reply(req["seq"], req["t"], delta_v, v_cmd, compensating, pub.n, pub.model_size,
                                      pub.frozen)
         return slot, state, delta_v, reply
@@ -520,7 +522,7 @@ class Server:
                                f"(admin {op} needs a robot that has sent predict or observe)")
         if op == "info":
             # Recording problems (drops, write errors) must be visible where users look first.
-            return {**slot.info_message(), "recorder": self.recorder.stats()}
+            return {**slot.info_message(self.worker.pairing_report(slot)), "recorder": self.recorder.stats()}
         if op == "snapshot":
             if self.snapshot_hook is None:
                 raise MessageError("unavailable", "snapshots are not enabled on this server")
@@ -570,7 +572,8 @@ class Server:
             "gc_long_pauses": self.gc_pauses.long_pauses(),
             "learning": {"queued": w.queued(), "capacity": w.capacity, "dropped": w.dropped,
                          "processed": w.processed, "internal_errors": w.internal_errors, "last_error": w.last_error,
-                         "publications_deferred": w.publications.deferred, "publications_waiting": w.publications.waiting},
+                         "publications_deferred": w.publications.deferred, "publications_waiting": w.publications.waiting,
+                         **w.describe()},
             "errors_unattributed": self.errors_unattributed,
             "other_servers": sorted(self.other_servers),
             "ownership": self.ownership.stats(),

@@ -149,6 +149,14 @@ class LearningWorker:
         if c.error is not None:
             raise c.error
 
+    def describe(self) -> dict[str, Any]:
+        """Server.stats' view of where learning runs."""
+        return {"mode": "thread", "pid": None, "alive": self.alive, "cpu_s": None}
+
+    def pairing_report(self, slot: RobotSlot) -> None:
+        """None: the slot's own pairer is the one that learns (LearningProcess answers otherwise)."""
+        return None
+
     def queued(self) -> int:
         return len(self._queue)
 

@@ -142,12 +142,20 @@ def wait_for_server(port: int, prefix: str = "ffcomp", timeout: float = 60.0) ->
     process.ServerProcess(port=port, prefix=prefix).wait_ready(timeout)
 
 
+LEARNING_UNDER_TEST = os.environ.get("FFCOMP_TEST_LEARNING", "")
+"""``FFCOMP_TEST_LEARNING=process`` runs every server start_server launches with ``--learning process``
+(the whole suite against a learning process; CI runs the shipped default, tests/test_learning_process.py
+runs the server tests both ways)"""
+
+
 def start_server(port: int | None = None, *extra_args: str, env: dict[str, str] | None = None,
                  prefix: str = "ffcomp", ready_timeout: float = 60.0) -> ServerProcess:
     """Launch `python -m ffcomp serve` on tcp/127.0.0.1:port and wait until it is ready."""
     port = free_port() if port is None else port
     args = ["--prefix", prefix] if prefix != "ffcomp" else []
     args += list(extra_args)
+    if LEARNING_UNDER_TEST and "--learning" not in args and "--shards" not in args:
+        args += ["--learning", LEARNING_UNDER_TEST]
     # Recordings and snapshots go to a fresh directory per server unless the caller chooses one.
     full_env = dict(env or {})
     if "FFCOMP_DATA" not in full_env:

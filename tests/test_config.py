@@ -62,6 +62,7 @@ default = "ssl"
     ('[classes.a]\npreset = "ssl_omni"\n[classes.a.params]\ninitD = 3.0', "classes.a.params.initD"),
     ('[classes.a]\nlearner = "rls"\ndelay = 0.1', "classes.a.delay"),
     ('[classes.a]\nlearner = "rls"\n[server]\nqueue = 5', "server.queue"),
+    ('[classes.a]\nlearner = "rls"\n[server]\nlearning = "fork"', "server.learning"),
     ('[classes.a]\nlearner = "rls"\n[robots]\ndefault = "a"\nfallback = "a"', "robots.fallback"),
     ('[classes.a]\nlearner = "rls"\n[robots]\ndefault = "b"', "robots.default"),
     ('[classes.a]\nlearner = "rls"\n[robots.patterns]\n"x*" = "nope"', 'robots.patterns."x*"'),
@@ -80,6 +81,26 @@ def test_errors_name_the_key(text: str, names: str) -> None:
     with pytest.raises(ConfigError) as exc:
         parse_fleet(text, source="fleet.toml")
     assert names in str(exc.value) and str(exc.value).startswith("fleet.toml:")
+
+
+def test_learning_runs_in_a_thread_unless_the_fleet_or_the_command_line_says_process(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    assert parse_fleet('[classes.a]\nlearner = "rls"').server.learning == "thread"
+    fleet = tmp_path / "fleet.toml"
+    fleet.write_text('[server]\nlearning = "process"\n[classes.a]\nlearner = "rls"')
+    assert load_fleet(fleet).server.learning == "process"
+
+    def resolved(*args: str) -> str:
+        out = subprocess.run([sys.executable, "-m", "ffcomp", "serve", "--check-config", *args], capture_output=True,
+                             text=True, timeout=60, check=True).stdout
+        return json.loads(out)["server"]["learning"]
+
+    assert resolved("--fleet", str(fleet)) == "process"
+    assert resolved("--fleet", str(fleet), "--learning", "thread") == "thread"
+    assert resolved("--learning", "process") == "process"
 
 
 def test_missing_file_is_a_config_error(tmp_path) -> None:

@@ -121,4 +121,12 @@ def encode_sample(sample: Sequence[Any], encode: Callable[[Any], bytes]) -> byte
             and label.dtype is f and type(error) is a and error.dtype is f):
         return encode(_record(n, t_cmd, t_meas, seq, state.tolist(), delta_v.tolist(), v_meas.tolist(),
                               label.tolist(), error.tolist(), learned))
+    if (type(n) is int and type(seq) is int and type(t_cmd) is float and type(t_meas) is float
+            and type(learned) is bool and _float_list(state) and _float_list(delta_v) and _float_list(v_meas)
+            and _float_list(label) and _float_list(error)):  # as a learning process sends them (tolist())
+        return encode(_record(n, t_cmd, t_meas, seq, state, delta_v, v_meas, label, error, learned))
     return encode(sample_record_of(sample[1:]))
+
+
+def _float_list(v: Any) -> bool:
+    return type(v) is list and all(type(x) is float for x in v)
