@@ -101,6 +101,7 @@ class _ChildSlot(RobotSlot):
     server's snapshots, model records and admin info), on control ops and at the end."""
 
     outbox: _Outbox
+    incarnation = 0  # the server's number for this model of the robot (LearningProcess._incarnate)
     full_version = 0  # the version last sent whole
     full_sent = -1e9  # time.monotonic() then
 
@@ -110,13 +111,17 @@ class _ChildSlot(RobotSlot):
         if image is None:
             self.send_full()
         else:
-            self.outbox.put(("img", self.robot, image, self.counters.paired, self.counters.unpaired))
+            self.outbox.put(("img", self.robot, self.incarnation, image, *self._counts()))
         return pub
 
     def send_full(self) -> None:
         pub = self.published
         self.full_version, self.full_sent = pub.version, time.monotonic()
-        self.outbox.put(("pub", self.robot, pub, self.counters.paired, self.counters.unpaired))
+        self.outbox.put(("pub", self.robot, self.incarnation, pub, *self._counts()))
+
+    def _counts(self) -> tuple[int, int, int]:
+        c = self.counters  # dropped: by this process's own queue (the server counts its own)
+        return c.paired, c.unpaired, c.dropped_by_predict + c.dropped_by_observe
 
     def full_due(self, now: float) -> bool:
         return self.published.version != self.full_version and now - self.full_sent >= FULL_EVERY
@@ -133,9 +138,10 @@ class LearningChild:
         self._stop = threading.Event()
         self._sender = threading.Thread(target=self._send_loop, name="ffcomp-learning-out", daemon=True)
 
-    def install(self, robot: str, comp: Any, n: int) -> None:
+    def install(self, robot: str, incarnation: int, comp: Any, n: int) -> None:
         slot = _ChildSlot(robot, self.config.class_for(robot), working=comp, n=n)
         slot.outbox = self.outbox
+        slot.incarnation = incarnation
         self.slots[robot] = slot
 
     def run(self, reader: FrameReader) -> int:
@@ -179,7 +185,7 @@ class LearningChild:
             else:
                 self.worker.push_observe(slot, m[2])
         elif kind == "install":
-            self.install(m[1], m[2], m[3])
+            self.install(*m[1:])
         elif kind == "remove":
             self.slots.pop(m[1], None)
         elif kind in ("control", "pairing"):

@@ -12,13 +12,15 @@ The two talk over a private socket pair (inherited by the child only, never on t
 frames of a 4-byte big-endian length and a pickle of a list of messages, in order. Pickle is safe
 here because both ends are this server and its own child.
 
-* server → child: ``("install", robot, compensator, n)`` (a robot created or a model put in place),
+* server → child: ``("install", robot, incarnation, compensator, n)`` (a robot created or a model put
+  in place; the incarnation numbers it, so that what the child still sends of a robot removed
+  since is dropped),
   ``("remove", robot)``, ``("c", robot, t, seq, state, delta_v)`` (a command answered; the state as a list),
   ``("o", robot, obs)`` (a measurement), ``("control", id, robot, op)``, ``("pairing", id, robot, "")``
   (its pairer's report, for admin info), ``("stop",)``;
-* child → server: ``("ready",)`` (once, when it can learn), ``("img", robot, image, paired, unpaired)``
+* child → server: ``("ready",)`` (once, when it can learn), ``("img", robot, incarnation, image, paired, unpaired, dropped)``
   (a published model's predict image, service/predict_image.py: what predict reads),
-  ``("pub", robot, PublishedModel, paired, unpaired)`` (a published model whole, at most every
+  ``("pub", robot, incarnation, PublishedModel, paired, unpaired, dropped)`` (a published model whole, at most every
   second or so while it learns, after control ops and at the end; whole every time for learners
   without a predict image), ``("rec", method, args)``
   (what the worker gives its recorder: the server's recorder writes it, so the log is the same as
@@ -45,13 +47,17 @@ from typing import Any
 from ffcomp.schemas.errors import MessageError
 from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.predict_image import ImageModel
+from ffcomp.service.recording.records import LearnedSample
 from ffcomp.service.robot import Fleet, RobotSlot
 
 log = logging.getLogger("ffcomp.learning")
 
 FRAME_HEAD = struct.Struct(">I")
 SEND_EVERY = 0.05  # s: the sender passes commands on at least this often, measurement or not
+_tuple_new = tuple.__new__
 INSTALLS_PER_FRAME = 16  # restored models per frame at start (a large fleet's would make one huge frame)
+CONTROL_TIMEOUT = 2.0  # s: an admin op waits this long for the child (well within a client's query timeout)
+REPORT_TIMEOUT = 1.0  # s: admin info waits this long for the child's pairing report, then uses the last
 START_TIMEOUT = 60.0  # s: the child's imports and compiled kernels (cached on disk after the first run)
 
 
@@ -103,6 +109,8 @@ class LearningProcess:
         self._ready = threading.Event()
         self._acks: dict[int, list[Any]] = {}  # control id -> [Event, error, result]
         self._reports: dict[str, dict[str, Any]] = {}  # robot -> its latest pairing report
+        self._incarnations: dict[str, int] = {}  # robot -> the number of its model in the child now
+        self._next_incarnation = 0
         self._next_id = 0
         self._lock = threading.Lock()  # control ids and the acks table
         self._proc: subprocess.Popen[bytes] | None = None
@@ -138,29 +146,48 @@ class LearningProcess:
         self._wake.set()
 
     def _installed(self, slot: RobotSlot) -> None:  # Fleet.on_install: never dropped
-        self._out.append(("install", slot.robot, slot.working, slot.n))
+        if self._stopped.is_set():  # no one to tell (and nothing would ever take it off the queue)
+            return
+        self._out.append(("install", slot.robot, self._incarnate(slot.robot), slot.working, slot.n))
         self._wake.set()
 
     def _removed(self, robot: str) -> None:  # Fleet.on_remove
         self._reports.pop(robot, None)
+        self._incarnations.pop(robot, None)
+        if self._stopped.is_set():
+            return
         self._out.append(("remove", robot))
         self._wake.set()
 
-    def control(self, slot: RobotSlot, op: str, timeout: float = 5.0) -> None:
+    def _incarnate(self, robot: str) -> int:
+        """A new number for this robot's model in the child: what the child sends of an earlier one
+        (work it still had queued when the robot was removed) is not this robot's any more."""
+        with self._lock:
+            self._next_incarnation += 1
+            self._incarnations[robot] = self._next_incarnation
+            return self._next_incarnation
+
+    def control(self, slot: RobotSlot, op: str, timeout: float = CONTROL_TIMEOUT) -> None:
         """Run ``op`` on the child's worker and wait until it is applied and its model is here."""
         if self._proc is None:  # not started (restore): the slot's own model is the model
             _apply_here(slot, op, self.recorder)
             return
+        if op == "publish" and not self.alive:  # the model last published is all there is (and it is here)
+            return
         self._ask("control", slot.robot, op, timeout)
 
-    def pairing_report(self, slot: RobotSlot, timeout: float = 5.0) -> dict[str, Any] | None:
+    def pairing_report(self, slot: RobotSlot, timeout: float = REPORT_TIMEOUT) -> dict[str, Any] | None:
         """RobotSlot.pairing_report of the robot's mirror in the child (its pairer is there); the
-        slot's paired and unpaired counters are brought up to date with it."""
+        slot's paired and unpaired counters are brought up to date with it. A child that is gone,
+        or too busy to answer within ``timeout``: the report it gave last (admin info never fails
+        for it)."""
         if self._proc is None:
             return None
-        if not self.alive:  # what it said last (its pairer is gone with it)
+        try:
+            report = self._ask("pairing", slot.robot, "", timeout)
+        except MessageError:
             return self._reports.get(slot.robot)
-        report = self._reports[slot.robot] = self._ask("pairing", slot.robot, "", timeout)
+        self._reports[slot.robot] = report
         slot.counters.paired = report["paired"]
         slot.counters.unpaired = report["unpaired"]
         return report
@@ -179,12 +206,13 @@ class LearningProcess:
         self._wake.set()
         try:
             if not waiter[0].wait(timeout):
-                raise TimeoutError(f"the learning process did not do {what} within {timeout} s")
+                raise MessageError("unavailable", f"the learning process did not do {what} within {timeout:g} s "
+                                   f"(it is behind or stuck); try again")
         finally:
             with self._lock:
                 self._acks.pop(cid, None)
         if waiter[1] is not None:
-            raise RuntimeError(f"the learning process could not do {what}: {waiter[1]}")
+            raise MessageError("unavailable", f"the learning process could not do {what}: {waiter[1]}"[:300])
         return waiter[2]
 
     def queued(self) -> int:
@@ -222,7 +250,8 @@ class LearningProcess:
         held = self.fleet.mirror(self._installed, self._removed)
         send_frame(mine, [("hello", hello)])
         for k in range(0, len(held), INSTALLS_PER_FRAME):
-            send_frame(mine, [("install", s.robot, s.working, s.n) for s in held[k:k + INSTALLS_PER_FRAME]])
+            send_frame(mine, [("install", s.robot, self._incarnate(s.robot), s.working, s.n)
+                              for s in held[k:k + INSTALLS_PER_FRAME]])
         self._sender = threading.Thread(target=self._send_loop, name="ffcomp-learning-send", daemon=True)
         self._receiver = threading.Thread(target=self._receive_loop, name="ffcomp-learning-receive", daemon=True)
         self._sender.start()
@@ -289,6 +318,10 @@ class LearningProcess:
                 except OSError as exc:  # the child is gone: the receiver reports it
                     log.debug("sending to the learning process: %s", exc)
                     return
+                except Exception:  # a bug: learning cannot go on without what this thread sends
+                    log.exception("sending to the learning process failed: ending it")
+                    self._proc.kill()
+                    return
             if stop:
                 return
 
@@ -328,10 +361,10 @@ class LearningProcess:
     def _handle(self, m: tuple[Any, ...]) -> bool:
         kind = m[0]
         if kind == "img" or kind == "pub":
-            _, robot, model, paired, unpaired = m
+            _, robot, incarnation, model, paired, unpaired, dropped = m
             slot = self.fleet.get(robot)
-            if slot is None:
-                return False
+            if slot is None or incarnation != self._incarnations.get(robot):
+                return False  # a model of a robot removed since (or of one this server gave up)
             if kind == "img":
                 try:
                     model = ImageModel(model, slot.working)
@@ -345,11 +378,14 @@ class LearningProcess:
                 slot.n = model.n
                 slot.counters.paired = paired
                 slot.counters.unpaired = unpaired
+                slot.counters.dropped_by_learning = dropped
                 slot.serving = model  # the one reference swap predict sees
                 slot.last_publish = time.monotonic()
         elif kind == "rec":
             _, method, args = m
-            if args[0] == "summary":  # the predict side's counters are here, the pairer's there
+            if method == "record_samples":  # the recorder (and a live view in front of it) read fields by name
+                args = ([_tuple_new(LearnedSample, s) for s in args[0]], args[1])
+            elif args[0] == "summary":  # the predict side's counters are here, the pairer's there
                 slot = self.fleet.get(args[1])
                 if slot is not None:
                     child = args[2]["counters"]

@@ -276,6 +276,9 @@ class Ownership:
         if slot is not None and final:
             try:
                 srv.worker.control(slot, "publish")  # what the worker has learned up to now
+            except Exception as exc:  # learning is stuck or gone: the model last published goes instead
+                log.warning("robot %s: could not publish its newest learning before the hand-over: %s", robot, exc)
+            try:
                 self._put(slot, final=True)
             except Exception as exc:
                 self.put_errors += 1

@@ -67,7 +67,7 @@ class Counters:
     """Per-robot counters; every field has one writing thread (named in the comment)."""
 
     __slots__ = ("predicts", "predict_errors", "observes", "observe_errors", "admin_errors",
-                 "paired", "unpaired", "dropped_by_predict", "dropped_by_observe")
+                 "paired", "unpaired", "dropped_by_predict", "dropped_by_observe", "dropped_by_learning")
 
     def __init__(self) -> None:
         self.predicts = 0  # predict thread
@@ -79,6 +79,7 @@ class Counters:
         self.unpaired = 0  # worker
         self.dropped_by_predict = 0  # predict thread (its push found the queue full)
         self.dropped_by_observe = 0  # observe thread
+        self.dropped_by_learning = 0  # a learning process's own queue (its receive thread reports them)
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -86,7 +87,7 @@ class Counters:
             "observes": self.observes,
             "paired": self.paired,
             "unpaired": self.unpaired,
-            "dropped": self.dropped_by_predict + self.dropped_by_observe,
+            "dropped": self.dropped_by_predict + self.dropped_by_observe + self.dropped_by_learning,
             "errors": self.predict_errors + self.observe_errors + self.admin_errors,
         }
 
@@ -378,14 +379,15 @@ class Fleet:
                 del robots[victim.robot]
                 self.evicted += 1
             robots[robot] = slot
-            self._robots = robots
+            # told before the slot is visible: a predict or observe that finds it then queues its work
+            # behind the install (lookups take no lock)
+            if victim is not None and self.on_remove is not None:
+                self.on_remove(victim.robot)
             if self.on_install is not None:
                 self.on_install(slot)
-            if victim is not None:
-                if self.on_remove is not None:
-                    self.on_remove(victim.robot)
-                if self.on_evict is not None:
-                    self.on_evict(victim)
+            self._robots = robots
+            if victim is not None and self.on_evict is not None:
+                self.on_evict(victim)
             return slot, True
 
     def _evictable(self, now: float) -> RobotSlot | None:
@@ -413,9 +415,9 @@ class Fleet:
             slot = RobotSlot(robot, cls, working=working, n=n)
             robots = dict(self._robots)
             robots[robot] = slot
-            self._robots = robots
-            if self.on_install is not None:
+            if self.on_install is not None:  # before it is visible (see get_or_create)
                 self.on_install(slot)
+            self._robots = robots
             return slot
 
     def mirror(self, on_install: Callable[[RobotSlot], None], on_remove: Callable[[str], None]) -> list[RobotSlot]:

@@ -151,3 +151,146 @@ def test_predicts_go_on_when_the_learning_process_dies(server_factory) -> None:
     finally:
         raw.s.close()
     assert srv.stop() == 0, srv.log()[-3000:]
+
+
+# --------------------------------------------------------------------------- the two processes' contract
+_FLEET = """
+[server]
+queue_size = 50000
+publish_interval = 0.05
+summary_interval = 0
+[classes.ssl]
+preset = "ssl_omni"
+[classes.ssl.settings]
+min_samples = 20
+[robots]
+default = "ssl"
+"""
+
+
+def _feed(lp, slot, k0: int, k1: int) -> None:
+    import numpy as np
+
+    rng = np.random.default_rng(k0)
+    for k in range(k0, k1):
+        lp.push_command(slot, (k * 0.01, k, np.concatenate([rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)]),
+                               (0.0, 0.0, 0.0)))
+    for k in range(k0, k1):
+        lp.push_observe(slot, {"v": 1, "t": k * 0.01 + 0.1, "v_meas": [0.1, 0.2, 0.3], "seq": k})
+
+
+def _wait(pred, timeout: float) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def test_a_robot_removed_and_created_again_never_gets_its_old_model_back() -> None:
+    """Work the child still had queued for a robot when it was removed (given up to another server,
+    say) is learned on the old copy; what that copy publishes must not reach the robot created again."""
+    import time
+
+    import numpy as np
+
+    from ffcomp.service.config import parse_fleet
+    from ffcomp.service.learning_process import LearningProcess
+    from ffcomp.service.robot import Fleet
+
+    fleet = Fleet(parse_fleet(_FLEET))
+    lp = LearningProcess(fleet=fleet, capacity=50_000, publish_interval=0.05, summary_interval=0.0)
+    lp.start()
+    try:
+        slot, _ = fleet.get_or_create("r1")
+        _feed(lp, slot, 0, 400)
+        assert _wait(lambda: slot.serving.n == 400, 20.0), slot.serving.n
+        _feed(lp, slot, 400, 1400)  # still queued in the child when r1 goes
+        fleet.remove("r1")
+        again, _ = fleet.get_or_create("r1")
+        time.sleep(2.0)  # the old copy learns its queue and publishes meanwhile
+        state = np.array([0.5, 0.2, 0.3, 0.0, 0.0, 0.0])
+        assert again.serving.n == 0 and again.published.n == 0
+        assert again.serving.predict_lists(state) == again.working.predict_lists(state)  # a fresh model's answer
+        _feed(lp, again, 2000, 2100)  # and the new one learns and is served as usual
+        assert _wait(lambda: again.serving.n == 100, 20.0), again.serving.n
+    finally:
+        lp.stop()
+
+
+def test_a_dead_learning_process_queues_nothing_more() -> None:
+    import os
+    import signal
+
+    from ffcomp.service.config import parse_fleet
+    from ffcomp.service.learning_process import LearningProcess
+    from ffcomp.service.robot import Fleet
+
+    fleet = Fleet(parse_fleet(_FLEET))
+    lp = LearningProcess(fleet=fleet, capacity=50_000, publish_interval=0.05, summary_interval=0.0)
+    lp.start()
+    try:
+        slot, _ = fleet.get_or_create("r1")
+        os.kill(lp.pid, signal.SIGKILL)
+        assert _wait(lambda: not lp.alive, 10.0)
+        for k in range(200):  # new robots (installs), their work, removals: none of it can go anywhere
+            s, _ = fleet.get_or_create(f"n{k}")
+            _feed(lp, s, 0, 5)
+            fleet.remove(f"n{k}")
+        assert len(lp._out) == 0 and slot.counters.dropped_by_predict == 0
+        assert fleet.get("n0") is None and lp.dropped >= 200 * 10
+    finally:
+        lp.stop()
+
+
+def test_a_stalled_learning_process_leaves_admin_answering(server_factory) -> None:
+    """SIGSTOP on the child: info answers from the last pairing report, ops that need the child are
+    refused as unavailable (never internal); SIGCONT: everything works again."""
+    import os
+    import signal
+    import time
+
+    import numpy as np
+
+    from conftest import open_client
+    from test_server import Raw, run_disturbed_loop
+
+    srv = server_factory("--fleet", str(TEST_FLEET), "--learning", "process")
+    raw = Raw(open_client(srv.port))
+    child = None
+    try:
+        run_disturbed_loop(raw, "conv-stall", 100, t0=0.0, gain=np.array([0.7, 0.8, 0.6]), offset=np.zeros(3))
+        info = raw.wait_info("conv-stall", lambda i: i["samples"] == 90)
+        child = _learning_stats(raw)["pid"]
+        os.kill(child, signal.SIGSTOP)
+        t0 = time.monotonic()
+        stalled = raw.info("conv-stall")
+        assert time.monotonic() - t0 < 4.0 and stalled["pairing"] == info["pairing"]
+        ok, err = raw.admin("conv-stall", "freeze")
+        assert not ok and err["code"] == "unavailable" and "learning process" in err["message"], err
+        os.kill(child, signal.SIGCONT)
+        child = None
+        ok, ack = raw.admin("conv-stall", "freeze")
+        assert ok, ack
+        assert raw.wait_info("conv-stall", lambda i: i["frozen"])["frozen"] is True
+    finally:
+        if child is not None:
+            os.kill(child, signal.SIGCONT)
+        raw.s.close()
+    assert srv.stop() == 0, srv.log()[-3000:]
+
+
+def test_the_live_view_and_the_log_get_the_samples_of_a_learning_process(tmp_path, monkeypatch) -> None:
+    """`--foxglove` puts a live view in front of the recorder; the samples the child sends back go
+    through it to the log too (the view reads them by field name)."""
+    import conftest
+    from ffcomp.service.recording.reader import LogSet
+    from test_liveview import test_ffcomp_serve_streams_the_live_view_of_a_learning_robot as live_view_test
+
+    monkeypatch.setattr(conftest, "LEARNING_UNDER_TEST", "process")
+    live_view_test(tmp_path)
+    samples = [r for r in LogSet.of([tmp_path / "data" / "logs"]).records() if r.kind == "sample"]
+    assert len(samples) > 100
