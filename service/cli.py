@@ -159,7 +159,9 @@ def _serve(args: argparse.Namespace, fleet: Any, zconf: Any, server_id: str, per
         server = Server(fleet, zconf, prefix=args.prefix, server_id=server_id,
                         recorder=recorder, snapshot_hook=persist.snapshot_hook)
         persist.attach(server)  # restore models (snapshots + logs), hooks, periodic snapshots
-        if hasattr(server.worker, "niceness"):  # a learning process: niced as a whole, from its start
+        from ffcomp.service.learning_process import LearningProcess
+
+        if isinstance(server.worker, LearningProcess):  # niced as a whole, from its start
             server.worker.niceness = args.background_nice
         # Everything that exists once the server is up (modules, compiled kernels, restored models)
         # lives as long as the process: out of the cyclic collector's reach, a full collection no

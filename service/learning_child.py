@@ -246,12 +246,27 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     hello = first[0][1]  # the robots held already follow, in frames of their own
     logging.basicConfig(level=hello["log_level"], format="%(asctime)s %(levelname)s %(name)s[learning]: %(message)s")
-    if hello["niceness"] > 0 and hasattr(os, "nice"):  # before any thread: they inherit it
-        try:
-            os.nice(hello["niceness"])
-        except OSError as exc:
-            log.warning("cannot lower the learning process's priority: %s", exc)
+    if hello["niceness"] > 0:
+        _lower_priority(hello["niceness"])
     return LearningChild(sock, hello).run(reader)
+
+
+def _lower_priority(niceness: int) -> None:
+    """Add ``niceness`` to every thread of this process (Linux: a nice value is per thread; the
+    threads started from here on inherit it, those that imports started, e.g. numpy's BLAS pool,
+    need it set)."""
+    if not sys.platform.startswith("linux"):
+        try:
+            os.nice(niceness)
+        except (OSError, AttributeError) as exc:
+            log.warning("cannot lower the learning process's priority: %s", exc)
+        return
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            nice = min(19, os.getpriority(os.PRIO_PROCESS, int(tid)) + niceness)
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except OSError as exc:  # e.g. a seccomp profile that forbids it: learn anyway
+            log.warning("cannot lower the priority of the learning process's thread %s: %s", tid, exc)
 
 
 if __name__ == "__main__":

@@ -2,8 +2,10 @@
 
 Threads: zenoh-python runs each declared entity's Python callback on its own thread (the
 "indirect" callback mode, measured with zenoh-python 1.10), so predict, observe, admin and fleet never queue
-behind each other in Python; the learning worker (service.worker) is one more thread. Predict
-never waits for it: it reads the robot's published immutable model (service.robot).
+behind each other in Python; the learning worker (service.worker) is one more thread, or with
+``server.learning = "process"`` a process of its own (service.learning_process). Predict never
+waits for it: it reads the robot's published immutable model, or that model's predict image
+(service.robot, RobotSlot.serving).
 
 Every callback catches everything: an exception escaping a queryable callback would finalize
 the query with 0 replies (zenoh-python 1.10), so errors always become ``reply_err`` ErrorReplies.

@@ -294,3 +294,26 @@ def test_the_live_view_and_the_log_get_the_samples_of_a_learning_process(tmp_pat
     live_view_test(tmp_path)
     samples = [r for r in LogSet.of([tmp_path / "data" / "logs"]).records() if r.kind == "sample"]
     assert len(samples) > 100
+
+
+def test_background_nice_lowers_the_whole_learning_process(server_factory) -> None:
+    import os
+    import sys
+
+    from conftest import open_client
+    from test_server import Raw
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("nice values per process: Linux")
+    srv = server_factory("--fleet", str(TEST_FLEET), "--learning", "process", "--background-nice", "5")
+    raw = Raw(open_client(srv.port))
+    try:
+        child = _learning_stats(raw)["pid"]
+        mine = os.getpriority(os.PRIO_PROCESS, srv.pid)
+        threads = os.listdir(f"/proc/{child}/task")
+        assert len(threads) >= 3  # its reader, the learning worker, its sender (and numba's)
+        for tid in threads:  # every thread of it, started after the nice
+            assert os.getpriority(os.PRIO_PROCESS, int(tid)) == min(19, mine + 5), tid
+    finally:
+        raw.s.close()
+    assert srv.stop() == 0
