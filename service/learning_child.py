@@ -29,6 +29,7 @@ from ffcomp.service.worker import LearningWorker
 log = logging.getLogger("ffcomp.learning.child")
 
 STATS_EVERY = 0.5  # s between the worker's counters sent to the server
+MESSAGES_PER_FRAME = 64
 FULL_EVERY = 1.0  # s: a robot's model goes whole to the server at most this often while it learns
 
 
@@ -47,17 +48,18 @@ class _Outbox:
             self.wake.set()
 
     def flush(self) -> bool:
-        batch = []
+        """Send what is queued, in frames of at most MESSAGES_PER_FRAME (at the end, every robot's
+        model goes whole: one frame of them all could be hundreds of MB)."""
         while self.q:
-            batch.append(self.q.popleft())
-        if not batch:
-            return True
-        try:
-            send_frame(self.sock, batch)
-            return True
-        except OSError:
-            self.closed = True
-            return False
+            batch = []
+            while self.q and len(batch) < MESSAGES_PER_FRAME:
+                batch.append(self.q.popleft())
+            try:
+                send_frame(self.sock, batch)
+            except OSError:
+                self.closed = True
+                return False
+        return True
 
 
 class _ForwardingRecorder:
