@@ -49,6 +49,7 @@ from ffcomp.service.hooks import NullRecorder, Recorder
 from ffcomp.service.predict_image import ImageModel
 from ffcomp.service.recording.records import LearnedSample
 from ffcomp.service.robot import Fleet, RobotSlot
+from ffcomp.service.worker import apply_control
 
 log = logging.getLogger("ffcomp.learning")
 
@@ -170,7 +171,7 @@ class LearningProcess:
     def control(self, slot: RobotSlot, op: str, timeout: float = CONTROL_TIMEOUT) -> None:
         """Run ``op`` on the child's worker and wait until it is applied and its model is here."""
         if self._proc is None:  # not started (restore): the slot's own model is the model
-            _apply_here(slot, op, self.recorder)
+            apply_control(slot, op, self.recorder)
             return
         if op == "publish" and not self.alive:  # the model last published is all there is (and it is here)
             return
@@ -412,21 +413,3 @@ class LearningProcess:
         elif kind == "stopped":
             return True
         return False
-
-
-def _apply_here(slot: RobotSlot, op: str, recorder: Recorder) -> None:
-    """A control op on a slot whose model is still the server's own (before the child runs), as
-    LearningWorker applies it."""
-    comp = slot.working
-    if op == "reset":
-        comp.reset()
-    elif op == "freeze":
-        comp.freeze()
-    elif op == "unfreeze":
-        comp.unfreeze()
-    elif op != "publish":
-        raise ValueError(f"unknown control op {op!r}")
-    slot.publish()
-    if op != "publish":
-        recorder.record("event", slot.robot, {"v": 1, "event": op, "message": f"{op} {slot.robot}",
-                                              "detail": {"n": slot.n}}, time.time_ns())

@@ -298,22 +298,7 @@ class LearningWorker:
 
     def _apply(self, c: ControlOp) -> None:
         try:
-            comp = c.slot.working
-            if c.op == "reset":
-                comp.reset()
-            elif c.op == "freeze":
-                comp.freeze()
-            elif c.op == "unfreeze":
-                comp.unfreeze()
-            elif c.op != "publish":
-                raise ValueError(f"unknown control op {c.op!r}")
-            c.slot.publish()
-            if c.op != "publish":
-                # Recorded here, on the learning thread, so that detail.n is exactly the sample
-                # index at which the op took effect (replay applies it between samples n and n+1).
-                self.recorder.record("event", c.slot.robot, {
-                    "v": 1, "event": c.op, "message": f"{c.op} {c.slot.robot}", "detail": {"n": c.slot.n},
-                }, time.time_ns())
+            apply_control(c.slot, c.op, self.recorder)
         except BaseException as exc:
             c.error = exc
         finally:
@@ -338,3 +323,23 @@ class LearningWorker:
                 "v": 1, "event": "drop", "message": f"learning queue full: dropped {n} oldest work items",
                 "detail": {"dropped": n, "dropped_total": self.dropped, "capacity": self.capacity},
             }, time.time_ns())
+
+
+def apply_control(slot: RobotSlot, op: str, recorder: Recorder) -> None:
+    """Apply a control op (reset | freeze | unfreeze | publish) to the slot's working model, publish
+    it, and record the op. Called where the model learns (the learning thread, or before it runs)."""
+    comp = slot.working
+    if op == "reset":
+        comp.reset()
+    elif op == "freeze":
+        comp.freeze()
+    elif op == "unfreeze":
+        comp.unfreeze()
+    elif op != "publish":
+        raise ValueError(f"unknown control op {op!r}")
+    slot.publish()
+    if op != "publish":
+        # Recorded here, where the model learns, so that detail.n is exactly the sample index at
+        # which the op took effect (replay applies it between samples n and n+1).
+        recorder.record("event", slot.robot, {"v": 1, "event": op, "message": f"{op} {slot.robot}",
+                                              "detail": {"n": slot.n}}, time.time_ns())
